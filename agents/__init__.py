@@ -1,0 +1,30 @@
+"""Learners that act in an env. Importing this package registers them in testbed.registry.AGENTS."""
+
+from dataclasses import dataclass
+
+from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.ppo import PPOAgent, PPOConfig
+from testbed.registry import AgentSpec, register_agent
+
+
+@dataclass(frozen=True)
+class PlainReplayConfig(OffPolicyConfig):
+    """DDPG without hindsight: the replay keeps the goals it saw."""
+
+    her: str = "none"
+    """relabelling strategy: future, final, episode, none"""
+
+
+def _offpolicy(rule: str):
+    return lambda task, cfg, seed: OffPolicyAgent(task, cfg, rule, seed)
+
+
+for _spec in [
+    AgentSpec("ddpg", "model-free", "DDPG, plain replay (no HER)", PlainReplayConfig, _offpolicy("ddpg")),
+    AgentSpec("ddpg_her", "model-free", "DDPG + HER, openai/baselines defaults", OffPolicyConfig, _offpolicy("ddpg")),
+    AgentSpec("td3_her", "model-free", "TD3 + HER (twin critics, delayed actor)", OffPolicyConfig, _offpolicy("td3")),
+    AgentSpec("sac_her", "model-free", "SAC + HER (entropy-tuned Gaussian actor)", OffPolicyConfig, _offpolicy("sac")),
+    AgentSpec("ppo", "model-free", "PPO (GAE, clipped objective), goal-conditioned", PPOConfig,
+              lambda task, cfg, seed: PPOAgent(task, cfg, seed)),
+]:
+    register_agent(_spec)

@@ -1,0 +1,66 @@
+"""Small torch networks shared by the agents. Inputs are normalised (obs, goal) concatenations."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+def mlp(inp: int, out: int, hidden: tuple[int, ...], act: type[nn.Module] = nn.ReLU) -> nn.Sequential:
+    """inp -> hidden... -> out, activation between layers, none at the end."""
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(inp, h), act()]
+        inp = h
+    layers.append(nn.Linear(inp, out))
+    return nn.Sequential(*layers)
+
+
+class DeterministicActor(nn.Module):
+    """pi(x) = tanh(mlp(x)). x (B, X) -> action (B, A) in [-1, 1]."""
+
+    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(inp, act_dim, hidden)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.tanh(self.net(x))
+
+
+class SquashedGaussianActor(nn.Module):
+    """tanh of a diagonal Gaussian (SAC). x (B, X) -> action (B, A), log-prob (B,)."""
+
+    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(inp, 2 * act_dim, hidden)
+
+    def forward(self, x: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor]:
+        mu, log_std = self.net(x).chunk(2, dim=-1)
+        log_std = log_std.clamp(-5.0, 2.0)
+        u = mu if deterministic else mu + log_std.exp() * torch.randn_like(mu)
+        a = torch.tanh(u)
+        logp = (-0.5 * ((u - mu) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2 * (math.log(2) - u - nn.functional.softplus(-2 * u))).sum(-1)
+        return a, logp
+
+
+class Critics(nn.Module):
+    """n independent Q networks. x (B, X), a (B, A) -> (n, B)."""
+
+    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...], n: int) -> None:
+        super().__init__()
+        self.qs = nn.ModuleList(mlp(inp + act_dim, 1, hidden) for _ in range(n))
+
+    def forward(self, x: Tensor, a: Tensor) -> Tensor:
+        xa = torch.cat([x, a], dim=-1)
+        return torch.stack([q(xa).squeeze(-1) for q in self.qs])
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, source: nn.Module, polyak: float) -> None:
+    """target <- polyak * target + (1 - polyak) * source, in place."""
+    tp, sp = list(target.parameters()), list(source.parameters())
+    torch._foreach_mul_(tp, polyak)
+    torch._foreach_add_(tp, sp, alpha=1.0 - polyak)

@@ -1,0 +1,223 @@
+"""Off-policy goal-conditioned actor-critic (DDPG, TD3, SAC) with HER replay, baselines' epoch protocol.
+
+An epoch is n_cycles x (one rollout of every env + n_batches updates), with the target networks
+moved once per cycle, as in openai/baselines HER. What differs between DDPG, TD3 and SAC lives in a
+small `Rule` (agents/rules.py); the loop, replay, normalisers and checkpoints are shared here.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from agents.rules import RULES, Nets
+from testbed.collect import Collector
+from testbed.normalizer import Normalizer
+from testbed.replay import EpisodeReplay, HerConfig
+from testbed.tasks import Task
+from testbed.types import Batch, Budget, Episodes, EpochStats, Obs
+
+
+@dataclass(frozen=True)
+class OffPolicyConfig:
+    """Hyper-parameters of DDPG/TD3/SAC with HER; defaults follow openai/baselines HER."""
+
+    her: str = "future"
+    """relabelling strategy: future, final, episode, none"""
+    her_k: float = 4.0
+    """relabelled goals per real goal (k=4: 80% of samples relabelled)"""
+    n_cycles: int = 0
+    """cycles per epoch; 0 = baselines' choice (10 on FetchReach, 50 elsewhere)"""
+    n_batches: int = 40
+    """gradient steps per cycle"""
+    batch_size: int = 256
+    """transitions per gradient step"""
+    buffer_size: int = 1_000_000
+    """replay capacity in transitions"""
+    gamma: float = 0.0
+    """discount; 0 = 1 - 1/horizon"""
+    polyak: float = 0.95
+    """target <- polyak * target + (1 - polyak) * online, once per cycle"""
+    lr_actor: float = 1e-3
+    """Adam learning rate of the actor"""
+    lr_critic: float = 1e-3
+    """Adam learning rate of the critic(s)"""
+    hidden: int = 256
+    """units per hidden layer"""
+    layers: int = 3
+    """hidden layers per network"""
+    action_l2: float = 1.0
+    """penalty on the squared pre-scaled action in the actor loss (DDPG/TD3)"""
+    random_eps: float = 0.3
+    """probability of a uniformly random action while exploring (DDPG/TD3)"""
+    noise_eps: float = 0.2
+    """std of the Gaussian action noise while exploring (DDPG/TD3)"""
+    clip_obs: float = 200.0
+    """raw observations are clipped to +-clip_obs before normalising"""
+    clip_norm: float = 5.0
+    """normalised inputs are clipped to +-clip_norm"""
+    clip_target: bool = True
+    """clip TD targets to the range the rewards allow, e.g. [-1/(1-gamma), 0] for sparse tasks"""
+    policy_delay: int = 2
+    """TD3: actor and target updates every policy_delay critic steps"""
+    target_noise: float = 0.2
+    """TD3: std of the smoothing noise on target actions"""
+    target_noise_clip: float = 0.5
+    """TD3: clip of that noise"""
+    init_alpha: float = 0.1
+    """SAC: initial entropy temperature (tuned towards entropy -|A| afterwards)"""
+
+    def __post_init__(self) -> None:
+        HerConfig(self.her, self.her_k)  # validates
+        for name in ("n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if self.n_cycles < 0:
+            raise ValueError("n_cycles must be >= 0")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError("gamma must be in [0, 1)")
+        if not 0.0 <= self.polyak <= 1.0:
+            raise ValueError("polyak must be in [0, 1]")
+        for name in ("random_eps",):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1]")
+
+
+class OffPolicyAgent:
+    """A goal-conditioned actor-critic; `rule` picks DDPG, TD3 or SAC."""
+
+    def __init__(self, task: Task, cfg: OffPolicyConfig, rule: str, seed: int = 0) -> None:
+        self.task, self.cfg = task, cfg
+        self.rule = RULES[rule]()
+        self.her = HerConfig(cfg.her, cfg.her_k)
+        self.gamma = cfg.gamma or 1.0 - 1.0 / task.horizon
+        self.n_cycles = cfg.n_cycles or (10 if task.name.startswith("FetchReach") else 50)
+        lo, hi = task.reward_range
+        self.target_range = (lo / (1 - self.gamma), hi / (1 - self.gamma)) if cfg.clip_target else (-np.inf, np.inf)
+        self.rng = np.random.default_rng([seed, 7])
+        self.obs_norm = Normalizer(task.obs_dim, cfg.clip_norm)
+        self.goal_norm = Normalizer(task.goal_dim, cfg.clip_norm)
+        inp = task.obs_dim + task.goal_dim
+        hidden = (cfg.hidden,) * cfg.layers
+        self.nets: Nets = self.rule.make_nets(inp, task.act_dim, hidden, cfg)
+        self.targets: Nets = copy.deepcopy(self.nets)
+        self.actor_opt = torch.optim.Adam(self.nets.actor.parameters(), lr=cfg.lr_actor)
+        self.critic_opt = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.lr_critic)
+        self.extra_opt = self.rule.make_extra_opt(self.nets, cfg)
+        self.replay = EpisodeReplay(cfg.buffer_size, task.horizon, task.obs_dim, task.goal_dim, task.act_dim)
+        self.epoch = 0
+        self.updates = 0
+
+    # acting -----------------------------------------------------------------------------------
+    def _inputs(self, obs: np.ndarray, goal: np.ndarray) -> torch.Tensor:
+        """Normalised (obs, goal) concatenation. (B, D), (B, G) -> (B, D+G)."""
+        o = self.obs_norm(np.clip(obs, -self.cfg.clip_obs, self.cfg.clip_obs))
+        g = self.goal_norm(np.clip(goal, -self.cfg.clip_obs, self.cfg.clip_obs))
+        return torch.from_numpy(np.concatenate([o, g], axis=-1))
+
+    def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
+        """Actions (B, A) in [-1, 1] for a batched observation."""
+        x = self._inputs(obs["observation"], obs["desired_goal"])
+        with torch.no_grad():
+            a = self.rule.act(self.nets, x, explore).numpy()
+        if explore and self.rule.baselines_noise:
+            a = np.clip(a + self.cfg.noise_eps * self.rng.standard_normal(a.shape), -1.0, 1.0)
+            random = self.rng.uniform(-1.0, 1.0, a.shape)
+            take = self.rng.random((a.shape[0], 1)) < self.cfg.random_eps
+            a = np.where(take, random, a)
+        return a.astype(np.float32)
+
+    # learning ---------------------------------------------------------------------------------
+    def observe(self, episodes: Episodes) -> None:
+        """Store episodes and update the normalisers with what HER will show the networks."""
+        self.replay.add(episodes)
+        self.obs_norm.update(np.clip(episodes.obs, -self.cfg.clip_obs, self.cfg.clip_obs))
+        goals = np.concatenate([episodes.desired.reshape(-1, self.task.goal_dim),
+                                episodes.achieved.reshape(-1, self.task.goal_dim)])
+        self.goal_norm.update(np.clip(goals, -self.cfg.clip_obs, self.cfg.clip_obs))
+
+    def update(self) -> dict[str, float]:
+        """One gradient step on a HER batch; returns losses."""
+        b: Batch = self.replay.sample(self.cfg.batch_size, self.her, self.task.reward, self.rng)
+        x = self._inputs(b.obs, b.goal)
+        x2 = self._inputs(b.next_obs, b.goal)
+        a = torch.from_numpy(b.action)
+        r = torch.from_numpy(b.reward)
+        with torch.no_grad():
+            y = (r + self.gamma * self.rule.next_value(self.nets, self.targets, x2, self.cfg)).clamp(
+                *self.target_range
+            )
+        q = self.nets.critic(x, a)
+        critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        losses = {"critic_loss": critic_loss.item() / q.shape[0], "q_mean": q[0].mean().item()}
+        self.updates += 1
+        if self.updates % self.rule.delay(self.cfg) == 0:
+            actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
+            # gradients for the actor only: autograd skips the critic's weight gradients
+            params = list(self.nets.actor.parameters())
+            for p, g in zip(params, torch.autograd.grad(actor_loss, params)):
+                p.grad = g
+            self.actor_opt.step()
+            self.rule.after_actor_step(self.nets, self.extra_opt, extra)
+            losses["actor_loss"] = actor_loss.item()
+        return losses
+
+    def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
+        """Run epochs until the budget is reached, yielding after each."""
+        while not budget.reached(self.epoch, collector.env_steps):
+            final_success, returns, sums, counts = [], [], {}, {}
+            for _ in range(self.n_cycles):
+                ep = collector.rollout(lambda o: self.act(o, explore=True))
+                self.observe(ep)
+                final_success.append(ep.success[:, -1])
+                returns.append(ep.rewards.sum(1))
+                for _ in range(self.cfg.n_batches):
+                    for k, v in self.update().items():
+                        sums[k] = sums.get(k, 0.0) + v
+                        counts[k] = counts.get(k, 0) + 1
+                self.rule.move_targets(self.nets, self.targets, self.cfg.polyak)
+            self.epoch += 1
+            yield EpochStats(
+                epoch=self.epoch,
+                env_steps=collector.env_steps,
+                train_success_rate=float(np.mean(np.concatenate(final_success))),
+                train_return=float(np.mean(np.concatenate(returns))),
+                losses={k: sums[k] / counts[k] for k in sums},
+            )
+
+    # checkpoints ------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "nets": self.nets.state_dict(),
+            "targets": self.targets.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "extra_opt": self.extra_opt.state_dict() if self.extra_opt else None,
+            "obs_norm": self.obs_norm.state_dict(),
+            "goal_norm": self.goal_norm.state_dict(),
+            "replay": self.replay.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "epoch": self.epoch,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.nets.load_state_dict(state["nets"])
+        self.targets.load_state_dict(state["targets"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        if self.extra_opt and state["extra_opt"]:
+            self.extra_opt.load_state_dict(state["extra_opt"])
+        self.obs_norm.load_state_dict(state["obs_norm"])
+        self.goal_norm.load_state_dict(state["goal_norm"])
+        self.replay.load_state_dict(state["replay"])
+        self.rng.bit_generator.state = state["rng"]
+        self.epoch, self.updates = int(state["epoch"]), int(state["updates"])

@@ -1,0 +1,195 @@
+"""PPO for goal tasks: Gaussian policy on normalised (obs, goal), GAE, clipped surrogate.
+
+Timeouts are truncations: the last step of every episode bootstraps from V(s_T).
+An epoch has n_cycles x (rollouts_per_cycle rollouts of every env + update_epochs passes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.nets import mlp
+from testbed.collect import Collector
+from testbed.normalizer import Normalizer
+from testbed.tasks import Task
+from testbed.types import Budget, EpochStats, Obs
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Hyper-parameters of PPO."""
+
+    n_cycles: int = 0
+    """cycles per epoch; 0 = as many env steps per epoch as ddpg_her (2 on FetchReach, 10 elsewhere)"""
+    rollouts_per_cycle: int = 5
+    """rollouts of every env between updates (5 x 2 envs x 50 steps = 500 steps)"""
+    update_epochs: int = 10
+    """passes over each cycle's data"""
+    minibatch: int = 100
+    """transitions per gradient step"""
+    gamma: float = 0.98
+    """discount"""
+    gae_lambda: float = 0.95
+    """GAE lambda"""
+    clip: float = 0.2
+    """clip range of the probability ratio"""
+    lr: float = 3e-4
+    """Adam learning rate (policy and value)"""
+    hidden: int = 64
+    """units per hidden layer"""
+    layers: int = 2
+    """hidden layers"""
+    vf_coef: float = 0.5
+    """weight of the value loss"""
+    ent_coef: float = 0.0
+    """weight of the entropy bonus"""
+    max_grad_norm: float = 0.5
+    """gradient norm clip"""
+    init_log_std: float = -0.5
+    """initial log std of the action noise"""
+
+    def __post_init__(self) -> None:
+        for name in ("rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.lr > 0):
+            raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
+
+
+class ActorCritic(nn.Module):
+    """Gaussian policy with a learned state-independent log std, and a value head. x (B, X)."""
+
+    def __init__(self, inp: int, act_dim: int, cfg: PPOConfig) -> None:
+        super().__init__()
+        hidden = (cfg.hidden,) * cfg.layers
+        self.pi = mlp(inp, act_dim, hidden, nn.Tanh)
+        self.v = mlp(inp, 1, hidden, nn.Tanh)
+        self.log_std = nn.Parameter(torch.full((act_dim,), cfg.init_log_std))
+
+    def dist(self, x: torch.Tensor) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self.pi(x), self.log_std.exp())
+
+    def value(self, x: torch.Tensor) -> torch.Tensor:
+        return self.v(x).squeeze(-1)
+
+
+class PPOAgent:
+    def __init__(self, task: Task, cfg: PPOConfig, seed: int = 0) -> None:
+        self.task, self.cfg = task, cfg
+        self.n_cycles = cfg.n_cycles or (2 if task.name.startswith("FetchReach") else 10)
+        self.obs_norm = Normalizer(task.obs_dim)
+        self.goal_norm = Normalizer(task.goal_dim)
+        self.net = ActorCritic(task.obs_dim + task.goal_dim, task.act_dim, cfg)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng([seed, 11])
+        self.epoch = 0
+
+    def _inputs(self, obs: Obs) -> torch.Tensor:
+        """(B, D+G) normalised input."""
+        return torch.from_numpy(
+            np.concatenate([self.obs_norm(obs["observation"]), self.goal_norm(obs["desired_goal"])], -1)
+        )
+
+    def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
+        with torch.no_grad():
+            d = self.net.dist(self._inputs(obs))
+            a = d.mean if not explore else d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)
+        return a.numpy()
+
+    def _collect(self, collector: Collector) -> tuple[dict[str, torch.Tensor], list[Any]]:
+        """Rollouts with the inputs and raw actions the policy used. Tensors are (N, ...) flattened."""
+        xs, raw, eps = [], [], []
+        for _ in range(self.cfg.rollouts_per_cycle):
+            x_ep, a_ep = [], []
+
+            def policy(o: Obs, x_ep: list = x_ep, a_ep: list = a_ep) -> np.ndarray:
+                x = self._inputs(o)
+                with torch.no_grad():
+                    d = self.net.dist(x)
+                    a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)
+                x_ep.append(x)
+                a_ep.append(a)
+                return a.numpy()
+
+            ep = collector.rollout(policy)
+            last = {"observation": ep.obs[:, -1], "desired_goal": ep.desired[:, -1]}
+            x_ep.append(self._inputs(last))
+            xs.append(torch.stack(x_ep, 1))  # (B, T+1, X)
+            raw.append(torch.stack(a_ep, 1))  # (B, T, A)
+            eps.append(ep)
+        x = torch.cat(xs)
+        a = torch.cat(raw)
+        r = torch.from_numpy(np.concatenate([e.rewards for e in eps]))
+        with torch.no_grad():
+            v = self.net.value(x)  # (N, T+1)
+            logp = self.net.dist(x[:, :-1]).log_prob(a).sum(-1)
+        adv = torch.zeros_like(r)
+        gae = torch.zeros(r.shape[0])
+        for t in reversed(range(r.shape[1])):  # no terminals: every episode is truncated at T
+            delta = r[:, t] + self.cfg.gamma * v[:, t + 1] - v[:, t]
+            gae = delta + self.cfg.gamma * self.cfg.gae_lambda * gae
+            adv[:, t] = gae
+        ret = adv + v[:, :-1]
+        flat = {"x": x[:, :-1].reshape(-1, x.shape[-1]), "a": a.reshape(-1, a.shape[-1]),
+                "logp": logp.reshape(-1), "adv": adv.reshape(-1), "ret": ret.reshape(-1)}
+        return flat, eps
+
+    def _update(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        n, cfg = data["x"].shape[0], self.cfg
+        adv = (data["adv"] - data["adv"].mean()) / (data["adv"].std() + 1e-8)
+        stats = {"policy_loss": 0.0, "value_loss": 0.0, "approx_kl": 0.0}
+        steps = 0
+        for _ in range(cfg.update_epochs):
+            for idx in torch.randperm(n, generator=self.gen).split(cfg.minibatch):
+                d = self.net.dist(data["x"][idx])
+                logp = d.log_prob(data["a"][idx]).sum(-1)
+                ratio = (logp - data["logp"][idx]).exp()
+                pg = -torch.min(ratio * adv[idx], ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv[idx]).mean()
+                vl = ((self.net.value(data["x"][idx]) - data["ret"][idx]) ** 2).mean()
+                loss = pg + cfg.vf_coef * vl - cfg.ent_coef * d.entropy().sum(-1).mean()
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
+                self.opt.step()
+                stats["policy_loss"] += float(pg)
+                stats["value_loss"] += float(vl)
+                stats["approx_kl"] += float((data["logp"][idx] - logp).mean())
+                steps += 1
+        return {k: v / steps for k, v in stats.items()}
+
+    def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
+        while not budget.reached(self.epoch, collector.env_steps):
+            success, returns, losses = [], [], []
+            for _ in range(self.n_cycles):
+                data, eps = self._collect(collector)
+                for e in eps:
+                    self.obs_norm.update(e.obs)
+                    self.goal_norm.update(e.desired)
+                    success.append(e.success[:, -1])
+                    returns.append(e.rewards.sum(1))
+                losses.append(self._update(data))
+            self.epoch += 1
+            yield EpochStats(self.epoch, collector.env_steps, float(np.mean(np.concatenate(success))),
+                             float(np.mean(np.concatenate(returns))),
+                             {k: float(np.mean([lo[k] for lo in losses])) for k in losses[0]})
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"net": self.net.state_dict(), "opt": self.opt.state_dict(), "obs_norm": self.obs_norm.state_dict(),
+                "goal_norm": self.goal_norm.state_dict(), "gen": self.gen.get_state(),
+                "rng": self.rng.bit_generator.state, "epoch": self.epoch}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.net.load_state_dict(state["net"])
+        self.opt.load_state_dict(state["opt"])
+        self.obs_norm.load_state_dict(state["obs_norm"])
+        self.goal_norm.load_state_dict(state["goal_norm"])
+        self.gen.set_state(state["gen"])
+        self.rng.bit_generator.state = state["rng"]
+        self.epoch = int(state["epoch"])

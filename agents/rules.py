@@ -1,0 +1,124 @@
+"""What DDPG, TD3 and SAC do differently, as small rules plugged into agents/offpolicy.py.
+
+Each rule builds its networks, acts, forms the bootstrap value of the TD target and the actor loss.
+x is the normalised (obs, goal) input (B, X); actions are (B, A) in [-1, 1].
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import torch
+from torch import Tensor, nn
+
+from agents.nets import Critics, DeterministicActor, SquashedGaussianActor, polyak_update
+
+
+class Nets(nn.Module):
+    """The learnable parts of an actor-critic: actor, critics, and (SAC) the log entropy temperature."""
+
+    def __init__(self, actor: nn.Module, critic: Critics, log_alpha: float | None = None) -> None:
+        super().__init__()
+        self.actor, self.critic = actor, critic
+        self.log_alpha = None if log_alpha is None else nn.Parameter(torch.tensor(float(log_alpha)))
+
+
+class Rule(Protocol):
+    baselines_noise: bool
+    """explore with baselines' Gaussian + uniformly random actions (else the rule's own sampling)"""
+
+    def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets: ...
+    def make_extra_opt(self, nets: Nets, cfg: Any) -> torch.optim.Optimizer | None: ...
+    def act(self, nets: Nets, x: Tensor, explore: bool) -> Tensor: ...
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor: ...
+    def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]: ...
+    def after_actor_step(self, nets: Nets, extra_opt: Any, extra: Any) -> None: ...
+    def delay(self, cfg: Any) -> int: ...
+    def move_targets(self, nets: Nets, targets: Nets, polyak: float) -> None: ...
+
+
+class DDPG:
+    """Deterministic actor, one critic, targets for both (Lillicrap et al.; baselines HER)."""
+
+    baselines_noise = True
+    n_critics = 1
+
+    def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
+        return Nets(DeterministicActor(inp, act_dim, hidden), Critics(inp, act_dim, hidden, self.n_critics))
+
+    def make_extra_opt(self, nets: Nets, cfg: Any) -> None:
+        return None
+
+    def act(self, nets: Nets, x: Tensor, explore: bool) -> Tensor:
+        return nets.actor(x)
+
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor:
+        return targets.critic(x2, targets.actor(x2))[0]
+
+    def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]:
+        a = nets.actor(x)
+        return -nets.critic(x, a)[0].mean() + cfg.action_l2 * (a**2).mean(), None
+
+    def after_actor_step(self, nets: Nets, extra_opt: Any, extra: Any) -> None:
+        return None
+
+    def delay(self, cfg: Any) -> int:
+        return 1
+
+    def move_targets(self, nets: Nets, targets: Nets, polyak: float) -> None:
+        polyak_update(targets, nets, polyak)
+
+
+class TD3(DDPG):
+    """Twin critics with the minimum in the target, target-action smoothing, delayed actor (Fujimoto et al.)."""
+
+    n_critics = 2
+
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor:
+        a2 = targets.actor(x2)
+        noise = (torch.randn_like(a2) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+        return targets.critic(x2, (a2 + noise).clamp(-1.0, 1.0)).min(0).values
+
+    def delay(self, cfg: Any) -> int:
+        return cfg.policy_delay
+
+
+class SAC:
+    """Squashed-Gaussian actor, twin critics, entropy temperature tuned to -|A| (Haarnoja et al.)."""
+
+    baselines_noise = False
+
+    def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
+        self.target_entropy = -float(act_dim)
+        actor = SquashedGaussianActor(inp, act_dim, hidden)
+        return Nets(actor, Critics(inp, act_dim, hidden, 2), log_alpha=torch.log(torch.tensor(cfg.init_alpha)))
+
+    def make_extra_opt(self, nets: Nets, cfg: Any) -> torch.optim.Optimizer:
+        return torch.optim.Adam([nets.log_alpha], lr=cfg.lr_actor)
+
+    def act(self, nets: Nets, x: Tensor, explore: bool) -> Tensor:
+        return nets.actor(x, deterministic=not explore)[0]
+
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor:
+        a2, logp2 = nets.actor(x2)
+        return targets.critic(x2, a2).min(0).values - nets.log_alpha.exp() * logp2
+
+    def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]:
+        a, logp = nets.actor(x)
+        alpha = nets.log_alpha.exp().detach()
+        return (alpha * logp - nets.critic(x, a).min(0).values).mean(), logp.detach()
+
+    def after_actor_step(self, nets: Nets, extra_opt: Any, logp: Tensor) -> None:
+        alpha_loss = -(nets.log_alpha * (logp + self.target_entropy)).mean()
+        extra_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        extra_opt.step()
+
+    def delay(self, cfg: Any) -> int:
+        return 1
+
+    def move_targets(self, nets: Nets, targets: Nets, polyak: float) -> None:
+        polyak_update(targets.critic, nets.critic, polyak)
+
+
+RULES: dict[str, type] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}

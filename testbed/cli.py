@@ -1,0 +1,188 @@
+"""The `testbed` command line. Bad input prints one line and exits 2; nothing existing is overwritten."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from testbed.errors import UserError  # noqa: E402
+from testbed.registry import AGENTS, COMMANDS, PRESETS, load_plugins  # noqa: E402
+from testbed.tasks import TASKS  # noqa: E402
+from testbed.types import Budget  # noqa: E402
+
+app = typer.Typer(
+    help="Train and compare manipulation-learning agents on Fetch and Shadow Hand tasks.",
+    add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None, no_args_is_help=True,
+)
+console = Console()
+
+
+@app.command()
+def tasks() -> None:
+    """List the tasks: CLI name, env id, reward, horizon, observation and goal sizes."""
+    table = Table("task", "env id", "reward", "horizon", "obs", "goal", "action")
+    for t in TASKS.values():
+        table.add_row(t.name, t.env_id, t.reward_type, str(t.horizon), str(t.obs_dim), str(t.goal_dim), str(t.act_dim))
+    console.print(table)
+
+
+@app.command()
+def agents() -> None:
+    """List the agents with their family."""
+    load_plugins()
+    table = Table("agent", "family", "what")
+    for spec in AGENTS.values():
+        table.add_row(spec.name, spec.family, spec.summary)
+    console.print(table)
+
+
+class _Progress:
+    """A progress bar over epochs or env steps, showing test success and steps/s."""
+
+    def __init__(self, budget: Budget, done_rows: list[dict]) -> None:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.by_steps = budget.env_steps is not None
+        total = budget.env_steps if self.by_steps else budget.epochs
+        self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
+                                 TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(), console=console)
+        self.bar = self.progress.add_task("training", total=total)
+        self.t0, self.s0 = time.perf_counter(), (done_rows[-1]["env_steps"] if done_rows else 0)
+        if done_rows:
+            self(done_rows[-1])
+
+    def __call__(self, row: dict) -> None:
+        rate = (row["env_steps"] - self.s0) / max(1e-9, time.perf_counter() - self.t0)
+        self.progress.update(
+            self.bar, completed=row["env_steps"] if self.by_steps else row["epoch"],
+            description=f"epoch {int(row['epoch'])} test success {row['test_success_rate']:.2f} {rate:.0f} steps/s",
+        )
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def train(
+    ctx: typer.Context,
+    task: str | None = typer.Option(None, help="task name, see `testbed tasks` (e.g. FetchPush, FetchPush-dense)"),
+    agent: str | None = typer.Option(None, help="agent name, see `testbed agents`"),
+    seed: int = typer.Option(0, help="random seed"),
+    epochs: int | None = typer.Option(None, help="train this many epochs (default 50 unless --steps)"),
+    steps: int | None = typer.Option(None, help="budget of env steps: stop at the first epoch end at or past it"),
+    out: Path | None = typer.Option(None, help="run directory (default: a new folder under runs/)"),
+    resume: Path | None = typer.Option(None, help="continue the killed or finished run in this directory"),
+) -> None:
+    """Train one agent on one task. Extra arguments `field=value` override config fields."""
+    from testbed import runs
+    from testbed.train import from_run_dir, resolve
+    from testbed.train import train as run_training
+
+    overrides = list(ctx.args)
+    if resume is not None:
+        run = from_run_dir(resume)
+        for label, given, recorded in (("task", task, run.task.name), ("agent", agent, run.spec.name)):
+            if given is not None and given != recorded:
+                raise UserError(f"--resume {resume}: that run is {label} {recorded!r}, not {given!r}")
+        if overrides:
+            raise UserError("--resume takes no overrides; the run keeps the config it was started with")
+        if epochs is not None or steps is not None:
+            run.budget = Budget(epochs, steps)
+    else:
+        if task is None or agent is None:
+            raise UserError("train needs --task and --agent (or --resume DIR)")
+        budget = Budget(epochs if epochs is not None or steps is not None else 50, steps)
+        run_dir = out or runs.default_run_dir(task, agent, seed)
+        if run_dir.exists() and (runs.holds_run(run_dir) or any(run_dir.iterdir())):
+            raise UserError(f"--out {run_dir} already exists and is not empty; choose another folder or --resume it")
+        run = resolve(task, agent, seed, overrides, budget, run_dir)
+    done = runs.read_metrics(run.run_dir) if resume else []
+    bar = _Progress(run.budget, done)
+    with bar.progress:
+        rows = run_training(run, resume=resume is not None, on_epoch=bar)
+    last = rows[-1] if rows else {}
+    console.print(f"run {run.run_dir}: {len(rows)} epochs, {int(last.get('env_steps', 0))} env steps, "
+                  f"final test success {last.get('test_success_rate', float('nan')):.2f}")
+
+
+@app.command(name="eval")
+def evaluate_cmd(
+    run_dir: Path = typer.Argument(..., help="a run directory written by `testbed train`"),
+    episodes: int = typer.Option(10, help="test episodes"),
+    video: Path | None = typer.Option(None, help="render episodes offscreen to this .gif or .mp4"),
+) -> None:
+    """Evaluate a run's checkpoint with the deterministic policy."""
+    from testbed import runs
+    from testbed.collect import Collector
+    from testbed.train import evaluate, from_run_dir, make_agent
+
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    if video is not None and video.exists():
+        raise UserError(f"--video {video} already exists; it is not overwritten")
+    run = from_run_dir(run_dir)
+    state = runs.load_checkpoint(run_dir)
+    agent = make_agent(run)
+    try:
+        agent.load_state_dict(state["agent"])
+    except (KeyError, RuntimeError, ValueError) as e:
+        raise UserError(f"checkpoint in {run_dir} does not fit agent {run.spec.name!r} ({type(e).__name__})") from None
+    with Collector(run.task, min(episodes, run.train_cfg.n_envs), run.train_cfg.n_workers, seed=run.seed + 10_000) as c:
+        success, ret = evaluate(agent, c, episodes)
+    console.print(f"{run.task.name} {run.spec.name}: test success {success:.2f}, return {ret:.2f} "
+                  f"over {episodes} episodes")
+    if video is not None:
+        from testbed.video import record
+
+        n = record(agent, run.task, video)
+        console.print(f"wrote {video} ({n} frames)")
+
+
+@app.command()
+def compare(
+    preset: str = typer.Option("quick", help="grid preset, see `testbed compare --list`"),
+    out: Path | None = typer.Option(None, help="report folder (default reports/<preset>); an existing one is resumed"),
+    jobs: int = typer.Option(0, help="runs in parallel (0 = one per core)"),
+    list_presets: bool = typer.Option(False, "--list", help="list the presets and exit"),
+) -> None:
+    """Train a preset grid (tasks x agents x seeds) and write report.md, success.png and results.csv."""
+    load_plugins()
+    if list_presets:
+        for p in PRESETS.values():
+            console.print(f"{p.name}: {p.summary}")
+        return
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
+    if jobs < 0:
+        raise UserError(f"--jobs must be >= 0, got {jobs}")
+    COMMANDS["compare"](PRESETS[preset], out, jobs or os.cpu_count() or 1, console)
+
+
+def main() -> None:
+    """Entry point: run the app, turning a UserError into one line on stderr and exit code 2."""
+    try:
+        app(standalone_mode=False)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except (typer.Exit, SystemExit) as e:
+        sys.exit(getattr(e, "exit_code", getattr(e, "code", 0)))
+    except typer.Abort:
+        print("aborted", file=sys.stderr)
+        sys.exit(130)
+    except Exception as e:
+        import click
+
+        if isinstance(e, click.ClickException):
+            print(f"error: {e.format_message()}", file=sys.stderr)
+            sys.exit(2)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,190 @@
+"""Collection of whole episodes from n_envs copies of a task's env, stepped in worker processes.
+
+Workers write observations straight into shared memory and exchange one tiny message per step,
+so both cores spend their time in MuJoCo rather than in pickling. With n_workers=0 the envs are
+stepped in this process (what a grid runner uses when it runs one job per core).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from testbed.tasks import Task, make_gym_env
+from testbed.types import Episodes, Obs
+
+Policy = Callable[[Obs], np.ndarray]
+"""Maps a batched observation to actions (B, A) in [-1, 1]."""
+
+
+class _Shared:
+    """Views of the shared step buffers for n envs: observation, goals, action, reward, success."""
+
+    def __init__(self, task: Task, n: int, raw: dict[str, Any] | None = None, ctx: Any = None) -> None:
+        shapes = {
+            "observation": (n, task.obs_dim),
+            "achieved_goal": (n, task.goal_dim),
+            "desired_goal": (n, task.goal_dim),
+            "action": (n, task.act_dim),
+            "reward": (n,),
+            "success": (n,),
+        }
+        if raw is None:
+            make = ctx.RawArray if ctx is not None else (lambda _t, size: bytearray(8 * size))
+            raw = {k: make("d", int(np.prod(s))) for k, s in shapes.items()}
+        self.raw = raw
+        self.arrays = {k: np.frombuffer(raw[k], dtype=np.float64).reshape(s) for k, s in shapes.items()}
+
+
+class _EnvGroup:
+    """The envs with global indices [lo, hi), writing into shared buffers."""
+
+    def __init__(self, task: Task, lo: int, hi: int, shared: _Shared) -> None:
+        self.envs = [make_gym_env(task.env_id).unwrapped for _ in range(lo, hi)]
+        self.lo, self.hi, self.a = lo, hi, shared.arrays
+
+    def _write(self, i: int, obs: dict[str, np.ndarray]) -> None:
+        for key in ("observation", "achieved_goal", "desired_goal"):
+            self.a[key][i] = obs[key]
+
+    def reset(self, seeds: np.ndarray) -> None:
+        for j, env in enumerate(self.envs):
+            obs, _ = env.reset(seed=int(seeds[self.lo + j]))
+            self._write(self.lo + j, obs)
+
+    def step(self) -> None:
+        for j, env in enumerate(self.envs):
+            i = self.lo + j
+            obs, reward, _, _, info = env.step(self.a["action"][i].copy())
+            self._write(i, obs)
+            self.a["reward"][i] = reward
+            self.a["success"][i] = float(info.get("is_success", 0.0))
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+SPIN_S = 0.005
+"""How long a waiting side polls before it sleeps: a sleeping vCPU takes ~0.5 ms to wake, an env step ~1 ms."""
+
+
+def _wait(conn: Any) -> Any:
+    """Receive from conn, polling for SPIN_S first, then blocking."""
+    deadline = time.perf_counter() + SPIN_S
+    while not conn.poll() and time.perf_counter() < deadline:
+        pass
+    return conn.recv()
+
+
+def _worker(task: Task, lo: int, hi: int, raw: dict[str, Any], n: int, conn: Any) -> None:
+    group = _EnvGroup(task, lo, hi, _Shared(task, n, raw=raw))
+    conn.send("ready")
+    while True:
+        cmd, arg = _wait(conn)
+        if cmd == "close":
+            group.close()
+            conn.send(None)
+            return
+        getattr(group, cmd)(*arg)
+        conn.send(None)
+
+
+class Collector:
+    """n_envs envs of one task, split between this process and n_workers worker processes.
+
+    Every episode is reset with a seed drawn from the collector's own generators (one stream for
+    training episodes, one for test episodes), so runs are reproducible and episodes replayable.
+    """
+
+    def __init__(self, task: Task, n_envs: int = 2, n_workers: int = 2, seed: int = 0) -> None:
+        if n_envs < 1:
+            raise ValueError("n_envs must be >= 1")
+        self.task, self.n_envs = task, n_envs
+        self.n_workers = min(n_workers, n_envs)
+        self.env_steps = 0
+        self.rngs = {"train": np.random.default_rng([seed, 1]), "test": np.random.default_rng([seed, 2])}
+        self._seeds = np.zeros(n_envs, np.int64)
+        ctx = mp.get_context("spawn")
+        self.shared = _Shared(task, n_envs, ctx=ctx if self.n_workers else None)
+        # this process steps the first share of the envs itself while the workers step theirs,
+        # which hides the workers' wake-up latency behind real work
+        bounds = np.linspace(0, n_envs, self.n_workers + 2).astype(int) if self.n_workers else np.array([0, n_envs])
+        self._local = _EnvGroup(task, 0, int(bounds[1]), self.shared)
+        self._conns: list[Any] = []
+        self._procs: list[Any] = []
+        for lo, hi in zip(bounds[1:-1], bounds[2:]):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(task, lo, hi, self.shared.raw, n_envs, child), daemon=True)
+            proc.start()
+            self._conns.append(parent)
+            self._procs.append(proc)
+        for conn in self._conns:
+            conn.recv()
+
+    def _call(self, cmd: str, *arg: Any) -> None:
+        for conn in self._conns:
+            conn.send((cmd, arg))
+        getattr(self._local, cmd)(*arg)
+        for conn in self._conns:
+            _wait(conn)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        a = self.shared.arrays
+        return {k: a[k].astype(np.float32) for k in ("observation", "achieved_goal", "desired_goal")}
+
+    def rollout(self, policy: Policy, stream: str = "train", seeds: np.ndarray | None = None) -> Episodes:
+        """One full episode in every env, acting with `policy`. Counts env steps of the train stream."""
+        t_max, task = self.task.horizon, self.task
+        b = self.n_envs
+        seeds = self.rngs[stream].integers(0, 2**31 - 1, size=b) if seeds is None else np.asarray(seeds)
+        self._call("reset", seeds)
+        obs = np.zeros((b, t_max + 1, task.obs_dim), np.float32)
+        ach = np.zeros((b, t_max + 1, task.goal_dim), np.float32)
+        des = np.zeros((b, t_max, task.goal_dim), np.float32)
+        act = np.zeros((b, t_max, task.act_dim), np.float32)
+        rew = np.zeros((b, t_max), np.float32)
+        suc = np.zeros((b, t_max), np.float32)
+        o = self._obs()
+        a_shared = self.shared.arrays
+        for t in range(t_max):
+            obs[:, t], ach[:, t], des[:, t] = o["observation"], o["achieved_goal"], o["desired_goal"]
+            action = np.clip(np.asarray(policy(o), np.float32), -1.0, 1.0)
+            act[:, t] = action
+            a_shared["action"][:] = action
+            self._call("step")
+            o = self._obs()
+            rew[:, t], suc[:, t] = a_shared["reward"], a_shared["success"]
+        obs[:, t_max], ach[:, t_max] = o["observation"], o["achieved_goal"]
+        if stream == "train":
+            self.env_steps += b * t_max
+        return Episodes(obs, ach, des, act, rew, suc, seeds)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"env_steps": self.env_steps, "rngs": {k: r.bit_generator.state for k, r in self.rngs.items()}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.env_steps = int(state["env_steps"])
+        for k, s in state["rngs"].items():
+            self.rngs[k].bit_generator.state = s
+
+    def close(self) -> None:
+        self._local.close()
+        for conn in self._conns:
+            try:
+                conn.send(("close", ()))
+                conn.recv()
+            except (BrokenPipeError, EOFError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=5)
+
+    def __enter__(self) -> Collector:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

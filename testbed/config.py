@@ -1,0 +1,63 @@
+"""Frozen-dataclass configs: CLI `field=value` overrides, validation, and JSON round trips."""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from typing import Any
+
+from testbed.errors import UserError
+
+
+def _coerce(text: str, kind: Any, name: str) -> Any:
+    kind = typing.get_origin(kind) or kind
+    try:
+        if kind is bool:
+            if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError
+            return text.lower() in ("true", "1", "yes")
+        if kind is int:
+            return int(float(text)) if float(text).is_integer() else int(text)
+        if kind is float:
+            return float(text)
+        return text
+    except ValueError:
+        raise UserError(f"override {name}={text!r}: expected a {getattr(kind, '__name__', kind)}") from None
+
+
+def field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def build(cls: type, values: dict[str, Any], what: str) -> Any:
+    """cls(**values), turning a validation error into a UserError that names `what`."""
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as e:
+        raise UserError(f"bad {what} setting: {e}") from None
+
+
+def split_overrides(pairs: list[str], classes: dict[str, type]) -> dict[str, dict[str, Any]]:
+    """Parse `field=value` strings and route each to the config class that declares the field.
+
+    classes maps a label to a dataclass; returns label -> {field: typed value}.
+    """
+    out: dict[str, dict[str, Any]] = {label: {} for label in classes}
+    for pair in pairs:
+        if "=" not in pair:
+            raise UserError(f"override {pair!r} is not of the form field=value")
+        name, text = pair.split("=", 1)
+        for label, cls in classes.items():
+            types = field_types(cls)
+            if name in types:
+                out[label][name] = _coerce(text, types[name], name)
+                break
+        else:
+            valid = sorted({f for cls in classes.values() for f in field_types(cls)})
+            raise UserError(f"unknown setting {name!r}; valid settings: {', '.join(valid)}")
+    return out
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)

@@ -1,0 +1,58 @@
+"""Registries that name the testbed's parts, and the plugin hook that fills them.
+
+testbed imports none of the other packages; they register here when the CLI loads the modules
+named in the `testbed.plugins` entry-point group (pyproject.toml), so imports stay one-way.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any
+
+from testbed.errors import UserError
+from testbed.tasks import Task
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """How to build one agent: `make(task, config, seed) -> Agent`; `config_cls` is its frozen config."""
+
+    name: str
+    family: str
+    summary: str
+    config_cls: type
+    make: Callable[[Task, Any, int], Any]
+    supports: Callable[[Task], bool] = lambda task: True
+
+
+AGENTS: dict[str, AgentSpec] = {}
+PRESETS: dict[str, Any] = {}
+COMMANDS: dict[str, Callable[..., Any]] = {}
+"""Extra CLI actions registered by plugins (e.g. "compare"), looked up by the CLI by name."""
+
+
+def register_agent(spec: AgentSpec) -> None:
+    AGENTS[spec.name] = spec
+
+
+def get_agent(name: str) -> AgentSpec:
+    load_plugins()
+    if name not in AGENTS:
+        raise UserError(f"unknown agent {name!r}; valid agents: {', '.join(AGENTS)}")
+    return AGENTS[name]
+
+
+_loaded = False
+
+
+def load_plugins() -> None:
+    """Import every module of the `testbed.plugins` entry-point group once."""
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True
+    for ep in entry_points(group="testbed.plugins"):
+        importlib.import_module(ep.value)

@@ -1,0 +1,131 @@
+"""Episode-structured replay buffer with hindsight goal relabelling (HER) as a sampling strategy.
+
+Episodes are stored whole in preallocated ring arrays, so sampling is O(batch) whatever the fill,
+and relabelled rewards come from one batched call of the task reward.
+Strategies: `future` (goal from a later step of the same episode, with probability
+1 - 1/(1+k)), `final` (the episode's last achieved goal), `episode` (any step of the episode),
+`none` (the original goal, plain replay).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from testbed.errors import UserError
+from testbed.tasks import RewardFn
+from testbed.types import Batch, Episodes
+
+HER_STRATEGIES = ("future", "final", "episode", "none")
+
+
+@dataclass(frozen=True)
+class HerConfig:
+    """Hindsight relabelling."""
+
+    strategy: str = "future"
+    """one of future, final, episode, none"""
+    k: float = 4.0
+    """relabelled goals per real goal; the relabel fraction is 1 - 1/(1+k) (k=4: 80%)"""
+
+    def __post_init__(self) -> None:
+        if self.strategy not in HER_STRATEGIES:
+            raise UserError(f"unknown HER strategy {self.strategy!r}; valid: {', '.join(HER_STRATEGIES)}")
+        if self.k < 0:
+            raise UserError(f"HER k must be >= 0, got {self.k}")
+
+    @property
+    def relabel_fraction(self) -> float:
+        return 0.0 if self.strategy == "none" else 1.0 - 1.0 / (1.0 + self.k)
+
+
+class EpisodeReplay:
+    """A ring of whole episodes of fixed horizon T, stored in float32.
+
+    capacity_steps is in transitions; it holds capacity_steps // T episodes.
+    """
+
+    def __init__(self, capacity_steps: int, horizon: int, obs_dim: int, goal_dim: int, act_dim: int) -> None:
+        self.horizon = horizon
+        self.capacity = max(1, capacity_steps // horizon)
+        n, t = self.capacity, horizon
+        self.obs = np.zeros((n, t + 1, obs_dim), np.float32)
+        self.achieved = np.zeros((n, t + 1, goal_dim), np.float32)
+        self.desired = np.zeros((n, t, goal_dim), np.float32)
+        self.actions = np.zeros((n, t, act_dim), np.float32)
+        self.n_episodes = 0  # total ever stored; the ring index is n_episodes % capacity
+
+    @property
+    def size(self) -> int:
+        """Episodes currently held."""
+        return min(self.n_episodes, self.capacity)
+
+    @property
+    def n_transitions(self) -> int:
+        return self.size * self.horizon
+
+    def add(self, episodes: Episodes) -> None:
+        """Store B episodes (see `Episodes` for shapes)."""
+        b = episodes.actions.shape[0]
+        idx = (self.n_episodes + np.arange(b)) % self.capacity
+        self.obs[idx] = episodes.obs
+        self.achieved[idx] = episodes.achieved
+        self.desired[idx] = episodes.desired
+        self.actions[idx] = episodes.actions
+        self.n_episodes += b
+
+    def sample(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator) -> Batch:
+        """n transitions, a fraction relabelled by `her`, rewards from one call of reward_fn."""
+        if self.size == 0:
+            raise RuntimeError("sample() on an empty replay buffer")
+        t_max = self.horizon
+        ep = rng.integers(0, self.size, size=n)
+        t = rng.integers(0, t_max, size=n)
+        goal = self.desired[ep, t].copy()
+        relabel = rng.random(n) < her.relabel_fraction
+        if relabel.any():
+            if her.strategy == "future":
+                # a step strictly after t, up to the final achieved goal at T
+                goal_t = t + 1 + (rng.random(n) * (t_max - t)).astype(np.int64)
+            elif her.strategy == "final":
+                goal_t = np.full(n, t_max)
+            else:  # episode
+                goal_t = rng.integers(0, t_max + 1, size=n)
+            goal[relabel] = self.achieved[ep[relabel], goal_t[relabel]]
+        next_achieved = self.achieved[ep, t + 1]
+        return Batch(
+            obs=self.obs[ep, t],
+            achieved=self.achieved[ep, t],
+            goal=goal,
+            action=self.actions[ep, t],
+            reward=np.asarray(reward_fn(next_achieved, goal), np.float32),
+            next_obs=self.obs[ep, t + 1],
+            next_achieved=next_achieved,
+        )
+
+    def all_episodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, achieved, desired, actions) of every held episode, oldest first not guaranteed."""
+        s = self.size
+        return self.obs[:s], self.achieved[:s], self.desired[:s], self.actions[:s]
+
+    def state_dict(self) -> dict[str, Any]:
+        s = self.size
+        return {
+            "obs": self.obs[:s].copy(),
+            "achieved": self.achieved[:s].copy(),
+            "desired": self.desired[:s].copy(),
+            "actions": self.actions[:s].copy(),
+            "n_episodes": self.n_episodes,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        s = state["obs"].shape[0]
+        if s > self.capacity or state["obs"].shape[1:] != self.obs.shape[1:]:
+            raise ValueError("replay state does not fit this buffer's shape")
+        self.obs[:s] = state["obs"]
+        self.achieved[:s] = state["achieved"]
+        self.desired[:s] = state["desired"]
+        self.actions[:s] = state["actions"]
+        self.n_episodes = int(state["n_episodes"])

@@ -1,0 +1,167 @@
+"""The task registry: env ids, horizons, goal layout and the batched reward of every seed task.
+
+`Task.reward(achieved, desired)` equals `env.unwrapped.compute_reward` (tests/unit/test_tasks.py
+proves it for every task); HER relabelling, planner costs and demo rewards all call it.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from testbed.errors import UserError
+
+
+def fetch_distance(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
+    """Euclidean goal distance. achieved, desired: (..., 3) -> (...)."""
+    return np.linalg.norm(achieved - desired, axis=-1)
+
+
+def _quat_mul(q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions (w, x, y, z) along the last axis. (..., 4) x (..., 4) -> (..., 4)."""
+    w0, x0, y0, z0 = np.moveaxis(q, -1, 0)
+    w1, x1, y1, z1 = np.moveaxis(r, -1, 0)
+    return np.stack(
+        [
+            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
+            w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
+        ],
+        axis=-1,
+    )
+
+
+def hand_distances(achieved: np.ndarray, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position (m) and rotation (rad) distance of object poses. achieved, desired: (..., 7) = xyz + quat."""
+    d_pos = np.linalg.norm(achieved[..., :3] - desired[..., :3], axis=-1)
+    conj = desired[..., 3:] * np.array([1.0, -1.0, -1.0, -1.0])
+    diff = _quat_mul(achieved[..., 3:], conj)
+    d_rot = 2.0 * np.arccos(np.clip(diff[..., 0], -1.0, 1.0))
+    return d_pos, d_rot
+
+
+@dataclass(frozen=True)
+class Task:
+    """One goal-conditioned task of the testbed.
+
+    Observations are dicts: observation (obs_dim,), achieved_goal (goal_dim,), desired_goal (goal_dim,).
+    `achieved_slice` says where the achieved goal sits inside `observation`, so a dynamics model that
+    predicts the next observation also predicts the next achieved goal.
+    """
+
+    name: str
+    env_id: str
+    family: str  # "fetch" or "hand"
+    reward_type: str  # "sparse" or "dense"
+    horizon: int
+    obs_dim: int
+    goal_dim: int
+    act_dim: int
+    achieved_slice: tuple[int, int]
+    distance_threshold: float
+    rotation_threshold: float = 0.0
+
+    def success(self, achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
+        """1.0 where the goal is reached. (..., goal_dim) x (..., goal_dim) -> (...) float32."""
+        if self.family == "hand":
+            d_pos, d_rot = hand_distances(achieved, desired)
+            ok = (d_pos < self.distance_threshold) & (d_rot < self.rotation_threshold)
+        else:
+            ok = fetch_distance(achieved, desired) <= self.distance_threshold
+        return ok.astype(np.float32)
+
+    def reward(self, achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
+        """The env's reward for a batch. (B, goal_dim) x (B, goal_dim) -> (B,) float32."""
+        achieved = np.asarray(achieved, dtype=np.float64)
+        desired = np.asarray(desired, dtype=np.float64)
+        if self.reward_type == "sparse":
+            return self.success(achieved, desired) - 1.0
+        if self.family == "hand":
+            d_pos, d_rot = hand_distances(achieved, desired)
+            return (-(10.0 * d_pos + d_rot)).astype(np.float32)
+        return (-fetch_distance(achieved, desired)).astype(np.float32)
+
+    @property
+    def reward_range(self) -> tuple[float, float]:
+        """Bounds of one step's reward, used to clip TD targets: sparse in [-1, 0], dense <= 0."""
+        return (-1.0, 0.0) if self.reward_type == "sparse" else (-np.inf, 0.0)
+
+    def make_env(self, render_mode: str | None = None):
+        """A fresh gymnasium env of this task."""
+        return make_gym_env(self.env_id, render_mode=render_mode)
+
+
+def make_gym_env(env_id: str, render_mode: str | None = None):
+    """gym.make with gymnasium-robotics registered and its import-time chatter silenced."""
+    import gymnasium as gym
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    return gym.make(env_id, render_mode=render_mode)
+
+
+def _fetch(name: str, base: str, obs_dim: int) -> list[Task]:
+    return [
+        Task(
+            name=name + suffix,
+            env_id=f"{base}{'Dense' if suffix else ''}-v4",
+            family="fetch",
+            reward_type="dense" if suffix else "sparse",
+            horizon=50,
+            obs_dim=obs_dim,
+            goal_dim=3,
+            act_dim=4,
+            achieved_slice=(0, 3) if obs_dim == 10 else (3, 6),
+            distance_threshold=0.05,
+        )
+        for suffix in ("", "-dense")
+    ]
+
+
+def _hand(name: str) -> list[Task]:
+    return [
+        Task(
+            name=name + suffix,
+            env_id=f"{name}{'Dense' if suffix else ''}-v1",
+            family="hand",
+            reward_type="dense" if suffix else "sparse",
+            horizon=100,
+            obs_dim=61,
+            goal_dim=7,
+            act_dim=20,
+            achieved_slice=(54, 61),
+            distance_threshold=0.01,
+            rotation_threshold=0.1,
+        )
+        for suffix in ("", "-dense")
+    ]
+
+
+TASKS: dict[str, Task] = {
+    t.name: t
+    for t in [
+        *_fetch("FetchReach", "FetchReach", 10),
+        *_fetch("FetchPush", "FetchPush", 25),
+        *_fetch("FetchSlide", "FetchSlide", 25),
+        *_fetch("FetchPickAndPlace", "FetchPickAndPlace", 25),
+        *_hand("HandManipulateBlock"),
+        *_hand("HandManipulateEgg"),
+    ]
+}
+
+
+def get_task(name: str) -> Task:
+    """The task called `name`, or a UserError listing the valid names."""
+    if name not in TASKS:
+        raise UserError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]

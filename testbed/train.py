@@ -1,0 +1,158 @@
+"""The training loop every agent shares: learn an epoch, test, log a row, checkpoint; resume."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from testbed import runs
+from testbed.collect import Collector
+from testbed.config import build, split_overrides, to_dict
+from testbed.errors import UserError
+from testbed.registry import AgentSpec, get_agent
+from testbed.seeding import seed_everything
+from testbed.tasks import Task, get_task
+from testbed.types import Budget
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of the training run itself, shared by every agent."""
+
+    n_envs: int = 2
+    """envs stepped together in each rollout (baselines HER: 2 per worker)"""
+    n_workers: int = 1
+    """extra processes stepping envs beside the main one (0: all in this process)"""
+    n_test: int = 10
+    """test episodes with the deterministic policy after every epoch"""
+    torch_threads: int = 0
+    """torch intra-op threads; 0 = one per core"""
+
+    def __post_init__(self) -> None:
+        if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0:
+            raise ValueError("n_envs and n_test must be >= 1, n_workers and torch_threads >= 0")
+
+
+def evaluate(agent: Any, collector: Collector, n_episodes: int) -> tuple[float, float]:
+    """(success rate at the final step, mean return) of the deterministic policy over n_episodes."""
+    success, returns = [], []
+    while len(success) < n_episodes:
+        ep = collector.rollout(lambda o: agent.act(o, explore=False), stream="test")
+        success.extend(ep.success[:, -1].tolist())
+        returns.extend(ep.rewards.sum(1).tolist())
+    return float(np.mean(success[:n_episodes])), float(np.mean(returns[:n_episodes]))
+
+
+@dataclass
+class Run:
+    """A resolved training run: what to train, how long, and where it writes."""
+
+    task: Task
+    spec: AgentSpec
+    seed: int
+    train_cfg: TrainConfig
+    agent_cfg: Any
+    budget: Budget
+    run_dir: Path
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "task": self.task.name,
+            "agent": self.spec.name,
+            "seed": self.seed,
+            "budget": {"epochs": self.budget.epochs, "env_steps": self.budget.env_steps},
+            "train": to_dict(self.train_cfg),
+            "agent_config": to_dict(self.agent_cfg),
+        }
+
+
+def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], budget: Budget,
+            run_dir: Path) -> Run:
+    """Check every name and number and build the Run; bad input raises UserError."""
+    task = get_task(task_name)
+    spec = get_agent(agent_name)
+    if not spec.supports(task):
+        raise UserError(f"agent {agent_name!r} cannot serve task {task_name!r}")
+    for label, value in (("epochs", budget.epochs), ("steps", budget.env_steps)):
+        if value is not None and value < 1:
+            raise UserError(f"--{label} must be >= 1, got {value}")
+    parts = split_overrides(overrides, {"train": TrainConfig, "agent": spec.config_cls})
+    return Run(task, spec, seed, build(TrainConfig, parts["train"], "train"),
+               build(spec.config_cls, parts["agent"], agent_name), budget, run_dir)
+
+
+def from_run_dir(run_dir: Path) -> Run:
+    """Rebuild the Run recorded in run_dir/config.json."""
+    cfg = runs.read_config(run_dir)
+    try:
+        spec = get_agent(cfg["agent"])
+        return Run(get_task(cfg["task"]), spec, int(cfg["seed"]), build(TrainConfig, cfg["train"], "train"),
+                   build(spec.config_cls, cfg["agent_config"], cfg["agent"]),
+                   Budget(cfg["budget"]["epochs"], cfg["budget"]["env_steps"]), run_dir)
+    except KeyError as e:
+        raise UserError(f"{run_dir}/config.json lacks {e}; it was not written by this testbed") from None
+
+
+def make_agent(run: Run) -> Any:
+    return run.spec.make(run.task, run.agent_cfg, run.seed)
+
+
+OnEpoch = Callable[[dict[str, Any]], None]
+
+
+def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None,
+          init_state: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Train until the budget, writing a row and a checkpoint per epoch. Returns the metric rows.
+
+    With resume, continues from run_dir/checkpoint.pt (or from scratch if the run died before its
+    first checkpoint); rows after the checkpoint are dropped, so no epoch is lost or repeated.
+    """
+    torch.set_num_threads(run.train_cfg.torch_threads or os.cpu_count() or 1)
+    seed_everything(run.seed)
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    agent = make_agent(run)
+    collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed)
+    rows: list[dict[str, Any]] = []
+    wall_before = 0.0
+    ckpt_path = run.run_dir / "checkpoint.pt"
+    if resume and ckpt_path.exists():
+        state = runs.load_checkpoint(ckpt_path)
+        agent.load_state_dict(state["agent"])
+        collector.load_state_dict(state["collector"])
+        torch.set_rng_state(state["torch_rng"])
+        rows, wall_before = state["metrics"], float(state["wall_s"])
+        runs.write_metrics(run.run_dir, rows)
+    else:
+        if init_state is not None:
+            agent.load_state_dict(init_state)
+        runs.write_config(run.run_dir, run.config())
+    start = time.perf_counter()
+    try:
+        for stats in agent.learn(collector, run.budget):
+            test_success, test_return = evaluate(agent, collector, run.train_cfg.n_test)
+            wall = wall_before + time.perf_counter() - start
+            row = {
+                "epoch": stats.epoch, "env_steps": stats.env_steps, "wall_s": round(wall, 3),
+                "test_success_rate": test_success, "test_return": test_return,
+                "train_success_rate": stats.train_success_rate, "train_return": stats.train_return,
+                **stats.losses,
+            }
+            rows.append(row)
+            runs.save_checkpoint(run.run_dir, {
+                "format": 1, "task": run.task.name, "agent_name": run.spec.name,
+                "agent": agent.state_dict(), "collector": collector.state_dict(),
+                "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall,
+            })
+            runs.write_metrics(run.run_dir, rows)
+            if on_epoch is not None:
+                on_epoch(row)
+    finally:
+        collector.close()
+    return rows

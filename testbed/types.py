@@ -1,0 +1,76 @@
+"""Data that crosses a seam: frozen dataclasses and NamedTuples with their shapes."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+Obs = Mapping[str, np.ndarray]
+"""A batched goal observation: observation (B, D), achieved_goal (B, G), desired_goal (B, G)."""
+
+
+class Episodes(NamedTuple):
+    """B complete episodes of horizon T, as the collector returns them.
+
+    obs (B, T+1, D), achieved (B, T+1, G), desired (B, T, G), actions (B, T, A),
+    rewards (B, T), success (B, T) (the env's is_success after each step),
+    seeds (B,) the reset seed of each episode.
+    """
+
+    obs: np.ndarray
+    achieved: np.ndarray
+    desired: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    success: np.ndarray
+    seeds: np.ndarray
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.actions.shape[0] * self.actions.shape[1])
+
+
+class Batch(NamedTuple):
+    """N transitions sampled from a replay: obs (N, D), achieved (N, G), goal (N, G), action (N, A),
+    reward (N,), next_obs (N, D), next_achieved (N, G). Episodes never terminate inside the
+    horizon (timeouts are truncations), so there is no done flag."""
+
+    obs: np.ndarray
+    achieved: np.ndarray
+    goal: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    next_achieved: np.ndarray
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How long to learn: stop at the first epoch end at or past `epochs` or `env_steps`."""
+
+    epochs: int | None = None
+    env_steps: int | None = None
+
+    def reached(self, epoch: int, env_steps: int) -> bool:
+        return (self.epochs is not None and epoch >= self.epochs) or (
+            self.env_steps is not None and env_steps >= self.env_steps
+        )
+
+
+@dataclass(frozen=True)
+class EpochStats:
+    """What an agent reports at the end of one epoch of learning.
+
+    epoch counts from 1; env_steps is the total of training steps so far (test episodes excluded);
+    train_success_rate is the success at the end of the epoch's training episodes;
+    losses holds scalar diagnostics by name (critic_loss, actor_loss, ...).
+    """
+
+    epoch: int
+    env_steps: int
+    train_success_rate: float
+    train_return: float
+    losses: dict[str, float] = field(default_factory=dict)
