@@ -6,6 +6,8 @@ proves it for every task); HER relabelling, planner costs and demo rewards all c
 
 from __future__ import annotations
 
+import contextlib
+import io
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -99,7 +101,8 @@ def make_gym_env(env_id: str, render_mode: str | None = None):
     """gym.make with gymnasium-robotics registered and its import-time chatter silenced."""
     import gymnasium as gym
 
-    with warnings.catch_warnings():
+    # gymnasium-robotics prints a notice about Adroit (not used here) on import
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
         warnings.simplefilter("ignore")
         import gymnasium_robotics
 

@@ -1,0 +1,67 @@
+"""Run every cell of a preset grid, one process per cell, resuming cells that already ran."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from experiments.presets import Preset
+from testbed.errors import UserError
+from testbed.train import resolve, train
+from testbed.types import Budget
+
+
+def cell_dir(report_dir: Path, task: str, agent: str, seed: int) -> Path:
+    return report_dir / "runs" / f"{task}__{agent}__{seed}"
+
+
+def cells(preset: Preset) -> list[tuple[str, str, int]]:
+    return [(t, a, s) for t in preset.tasks for a in preset.agents for s in preset.seeds]
+
+
+def _overrides(preset: Preset, jobs: int) -> list[str]:
+    # with one run per core, each run steps its envs in its own process and uses one torch thread
+    per_run = ["n_workers=0", "torch_threads=1"] if jobs > 1 else []
+    return per_run + list(preset.overrides)
+
+
+def _run_cell(task: str, agent: str, seed: int, preset: Preset, run_dir: Path, jobs: int) -> tuple[str, str, int]:
+    run = resolve(task, agent, seed, _overrides(preset, jobs), Budget(epochs=preset.epochs), run_dir)
+    train(run, resume=(run_dir / "config.json").exists())
+    return task, agent, seed
+
+
+def prepare(preset: Preset, report_dir: Path) -> None:
+    """Check every cell resolves and claim the report folder (or check it belongs to this preset)."""
+    for task, agent, seed in cells(preset):
+        resolve(task, agent, seed, _overrides(preset, 2), Budget(epochs=preset.epochs), Path("unused"))
+    marker = report_dir / "preset.json"
+    if report_dir.exists() and any(report_dir.iterdir()):
+        if not marker.exists():
+            raise UserError(f"--out {report_dir} exists and is not a compare report; choose another folder")
+        if json.loads(marker.read_text()) != json.loads(json.dumps(asdict(preset))):
+            raise UserError(f"--out {report_dir} holds a report of another grid; choose another folder")
+        return
+    report_dir.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps(asdict(preset), indent=2))
+
+
+def run_grid(preset: Preset, report_dir: Path, jobs: int, on_done: Any = None) -> None:
+    """Train every cell with `jobs` in parallel; a killed grid resumes where it stopped."""
+    todo = cells(preset)
+    if jobs <= 1:
+        for c in todo:
+            _run_cell(*c, preset, cell_dir(report_dir, *c), jobs)
+            if on_done:
+                on_done(c)
+        return
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_run_cell, *c, preset, cell_dir(report_dir, *c), jobs) for c in todo]
+        for f in as_completed(futures):
+            c = f.result()
+            if on_done:
+                on_done(c)

@@ -1,0 +1,38 @@
+"""Named grids for `testbed compare`: tasks x agents x seeds under one budget."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from testbed.tasks import TASKS
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A comparison grid. overrides apply to every run (`field=value`, as on the train command line)."""
+
+    name: str
+    summary: str
+    tasks: tuple[str, ...]
+    agents: tuple[str, ...]
+    seeds: tuple[int, ...]
+    epochs: int
+    overrides: tuple[str, ...] = field(default_factory=tuple)
+
+
+MODEL_FREE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "ppo")
+THESIS_AGENTS = ("ddpg", "ddpg_her", "ppo")
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in [
+        Preset("smoke", "one short epoch of ddpg_her and ppo on FetchReach: checks an install in about a minute",
+               ("FetchReach",), ("ddpg_her", "ppo"), (0,), 1, ("n_cycles=2",)),
+        Preset("quick", "FetchReach sparse+dense, the five model-free agents, 2 seeds, 5 epochs (~5-10 min on 2 cores)",
+               ("FetchReach", "FetchReach-dense"), MODEL_FREE, (0, 1), 5),
+        Preset("push", "FetchPush sparse+dense, ddpg / ddpg_her / ppo, 2 seeds, 20 epochs (~2 h on 2 cores)",
+               ("FetchPush", "FetchPush-dense"), THESIS_AGENTS, (0, 1), 20),
+        Preset("thesis", "the seed thesis grid: 6 tasks x sparse/dense x ddpg / ddpg_her / ppo, 350 epochs",
+               tuple(TASKS), THESIS_AGENTS, (0,), 350),
+    ]
+}

@@ -1,0 +1,132 @@
+"""Turn a grid's run folders into results.csv, report.md (the thesis's table) and success.png."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from experiments.grid import cell_dir, cells
+from experiments.presets import Preset
+from testbed.runs import read_metrics
+from testbed.tasks import TASKS
+
+THRESHOLD = 0.9
+
+
+def run_summary(rows: list[dict[str, float]]) -> dict[str, float | None]:
+    """Max test success, the first epoch it was reached, final success, env steps to THRESHOLD."""
+    s = np.array([r["test_success_rate"] for r in rows])
+    first = int(np.argmax(s))
+    hit = np.flatnonzero(s >= THRESHOLD)
+    return {
+        "epochs": len(rows),
+        "env_steps": rows[-1]["env_steps"],
+        "max_test_success": float(s.max()),
+        "epoch_of_max": rows[first]["epoch"],
+        "final_test_success": float(s[-1]),
+        "steps_to_0.9": rows[hit[0]]["env_steps"] if hit.size else None,
+        "wall_s": rows[-1]["wall_s"],
+    }
+
+
+def _curves(preset: Preset, report_dir: Path) -> dict[tuple[str, str], list[list[dict[str, float]]]]:
+    out: dict[tuple[str, str], list[list[dict[str, float]]]] = {}
+    for task, agent, seed in cells(preset):
+        rows = read_metrics(cell_dir(report_dir, task, agent, seed))
+        if rows:
+            out.setdefault((task, agent), []).append(rows)
+    return out
+
+
+def write_results(preset: Preset, report_dir: Path) -> list[dict]:
+    results = []
+    for task, agent, seed in cells(preset):
+        rows = read_metrics(cell_dir(report_dir, task, agent, seed))
+        if rows:
+            t = TASKS[task]
+            results.append({"task": task, "env": t.env_id, "reward": t.reward_type, "agent": agent, "seed": seed,
+                            **run_summary(rows)})
+    with open(report_dir / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(results[0]))
+        w.writeheader()
+        w.writerows(results)
+    return results
+
+
+def _mean_curve(runs: list[list[dict[str, float]]]) -> tuple[np.ndarray, np.ndarray]:
+    n = min(len(r) for r in runs)
+    s = np.array([[row["test_success_rate"] for row in r[:n]] for r in runs])
+    return np.array([row["epoch"] for row in runs[0][:n]]), s
+
+
+def write_markdown(preset: Preset, report_dir: Path, results: list[dict]) -> None:
+    curves = _curves(preset, report_dir)
+    lines = [f"# Comparison: preset `{preset.name}`", "", preset.summary, "",
+             f"Seeds {list(preset.seeds)}, {preset.epochs} epochs, {THRESHOLD:.0%} threshold. "
+             "Test success is the success rate of the deterministic policy over the test episodes after each epoch.",
+             "", "## Max test success rate (epoch first reached), seed-mean curve", ""]
+    lines += ["| agent | " + " | ".join(preset.tasks) + " |", "|---" * (len(preset.tasks) + 1) + "|"]
+    for agent in preset.agents:
+        cellv = []
+        for task in preset.tasks:
+            if (task, agent) not in curves:
+                cellv.append("-")
+                continue
+            epochs, s = _mean_curve(curves[(task, agent)])
+            m = s.mean(0)
+            cellv.append(f"{m.max():.2f} ({int(epochs[int(np.argmax(m))])})")
+        lines.append(f"| {agent} | " + " | ".join(cellv) + " |")
+    lines += ["", "## Final test success (mean ± std over seeds) and env steps to 0.9 (median of seeds that got there)",
+              "", "| task | agent | final success | steps to 0.9 | seeds reaching 0.9 | wall s (mean) |",
+              "|---|---|---|---|---|---|"]
+    for task in preset.tasks:
+        for agent in preset.agents:
+            rs = [r for r in results if r["task"] == task and r["agent"] == agent]
+            if not rs:
+                continue
+            final = np.array([r["final_test_success"] for r in rs])
+            hits = [r["steps_to_0.9"] for r in rs if r["steps_to_0.9"] is not None]
+            steps = f"{int(np.median(hits))}" if hits else "not reached"
+            lines.append(f"| {task} | {agent} | {final.mean():.2f} ± {final.std():.2f} | {steps} | "
+                         f"{len(hits)}/{len(rs)} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
+    lines += ["", "![test success per epoch](success.png)", "",
+              "Files: `results.csv` (one row per run), `runs/<task>__<agent>__<seed>/metrics.csv` (one row per epoch)."]
+    (report_dir / "report.md").write_text("\n".join(lines) + "\n")
+
+
+def plot(preset: Preset, report_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = _curves(preset, report_dir)
+    n = len(preset.tasks)
+    cols = min(n, 4)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.2 * rows), squeeze=False, sharey=True)
+    for ax, task in zip(axes.flat, preset.tasks):
+        for agent in preset.agents:
+            if (task, agent) not in curves:
+                continue
+            epochs, s = _mean_curve(curves[(task, agent)])
+            ax.plot(epochs, s.mean(0), label=agent)
+            ax.fill_between(epochs, s.min(0), s.max(0), alpha=0.2)
+        ax.set_title(task)
+        ax.set_xlabel("epoch")
+        ax.set_ylim(-0.05, 1.05)
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    axes[0][0].set_ylabel("test success rate")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(report_dir / "success.png", dpi=100)
+    plt.close(fig)
+
+
+def write_report(preset: Preset, report_dir: Path) -> None:
+    results = write_results(preset, report_dir)
+    write_markdown(preset, report_dir, results)
+    plot(preset, report_dir)

@@ -1,0 +1,32 @@
+import numpy as np
+
+from testbed.collect import Collector
+from testbed.tasks import TASKS
+
+
+def _random_policy(seed):
+    rng = np.random.default_rng(seed)
+    return lambda o: rng.uniform(-1, 1, (o["observation"].shape[0], 4))
+
+
+def test_workers_and_in_process_give_the_same_episodes():
+    task = TASKS["FetchPush"]
+    with Collector(task, n_envs=3, n_workers=1, seed=5) as a, Collector(task, n_envs=3, n_workers=0, seed=5) as b:
+        ea, eb = a.rollout(_random_policy(0)), b.rollout(_random_policy(0))
+    np.testing.assert_array_equal(ea.seeds, eb.seeds)
+    np.testing.assert_allclose(ea.obs, eb.obs)
+    assert a.env_steps == 3 * task.horizon
+    # the env's reward is the task's batched reward of the next achieved goal
+    np.testing.assert_allclose(ea.rewards, task.reward(ea.achieved[:, 1:].reshape(-1, 3),
+                                                       ea.desired.reshape(-1, 3)).reshape(3, -1), atol=1e-6)
+
+
+def test_test_stream_does_not_count_and_state_round_trips():
+    task = TASKS["FetchReach"]
+    with Collector(task, n_envs=2, n_workers=0, seed=1) as c:
+        c.rollout(_random_policy(1), stream="test")
+        assert c.env_steps == 0
+        state = c.state_dict()
+        first = c.rollout(_random_policy(2)).seeds
+        c.load_state_dict(state)
+        assert (c.rollout(_random_policy(2)).seeds == first).all()
