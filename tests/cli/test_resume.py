@@ -1,0 +1,36 @@
+"""Kill a training run mid-epoch, resume it: epochs continue, nothing lost or repeated."""
+
+import csv
+import signal
+import time
+
+from tests.helpers import cli, popen
+
+
+def _epochs(run_dir):
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return [int(r["epoch"]) for r in csv.DictReader(f)]
+
+
+def test_kill_and_resume_loses_and_repeats_nothing(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", "--task", "FetchReach", "--agent", "ddpg_her", "--epochs", "6", "--out", str(out),
+            "n_cycles=2", "n_batches=20"]
+    proc = popen(*args)
+    deadline = time.time() + 240
+    while len(_epochs(out)) < 2 and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(0.5)  # somewhere inside the next epoch
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = _epochs(out)
+    assert 2 <= len(done) < 6, done
+    res = cli("train", "--resume", str(out))
+    assert res.returncode == 0, res.stderr
+    assert _epochs(out) == [1, 2, 3, 4, 5, 6]
+    with open(out / "metrics.csv") as f:
+        steps = [int(float(r["env_steps"])) for r in csv.DictReader(f)]
+    assert steps == [200 * e for e in range(1, 7)]

@@ -1,0 +1,37 @@
+"""Real training runs with small budgets: what the model-free agents must (and may fail to) do."""
+
+from pathlib import Path
+
+from testbed.train import resolve, train
+from testbed.types import Budget
+
+
+def _train(task, agent, tmp_path: Path, budget: Budget, *overrides: str):
+    run = resolve(task, agent, 0, list(overrides), budget, tmp_path / f"{task}__{agent}")
+    return train(run)
+
+
+def test_ddpg_her_solves_fetch_reach_within_5000_steps(tmp_path):
+    rows = _train("FetchReach", "ddpg_her", tmp_path, Budget(env_steps=5000))
+    assert rows[-1]["env_steps"] == 5000
+    assert max(r["test_success_rate"] for r in rows) >= 0.9
+
+
+def test_ppo_improves_return_on_fetch_reach_dense(tmp_path):
+    rows = _train("FetchReach-dense", "ppo", tmp_path, Budget(epochs=6))
+    first, last = rows[0]["test_return"], max(r["test_return"] for r in rows[-2:])
+    assert last > first + 2.0, (first, last)
+
+
+def test_ddpg_and_ppo_run_and_log_on_sparse_push(tmp_path):
+    # the seed thesis: neither learns FetchPush; here they only have to run and log
+    for agent in ("ddpg", "ppo"):
+        rows = _train("FetchPush", agent, tmp_path, Budget(epochs=1), "n_cycles=1")
+        assert len(rows) == 1 and 0.0 <= rows[0]["test_success_rate"] <= 1.0
+        assert (tmp_path / f"FetchPush__{agent}" / "metrics.csv").exists()
+
+
+def test_td3_and_sac_her_train_a_short_epoch(tmp_path):
+    for agent in ("td3_her", "sac_her"):
+        rows = _train("FetchReach", agent, tmp_path, Budget(epochs=1), "n_cycles=2", "n_batches=10")
+        assert rows[0]["env_steps"] == 200 and "critic_loss" in rows[0]
