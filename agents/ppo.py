@@ -158,8 +158,8 @@ class PPOAgent:
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
                 self.opt.step()
-                stats["policy_loss"] += float(pg)
-                stats["value_loss"] += float(vl)
+                stats["policy_loss"] += pg.item()
+                stats["value_loss"] += vl.item()
                 stats["approx_kl"] += float((data["logp"][idx] - logp).mean())
                 steps += 1
         return {k: v / steps for k, v in stats.items()}

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from testbed.fastenv import speed_up
 from testbed.tasks import Task, make_gym_env
 from testbed.types import Episodes, Obs
 
@@ -44,7 +45,7 @@ class _EnvGroup:
     """The envs with global indices [lo, hi), writing into shared buffers."""
 
     def __init__(self, task: Task, lo: int, hi: int, shared: _Shared) -> None:
-        self.envs = [make_gym_env(task.env_id).unwrapped for _ in range(lo, hi)]
+        self.envs = [speed_up(make_gym_env(task.env_id).unwrapped) for _ in range(lo, hi)]
         self.lo, self.hi, self.a = lo, hi, shared.arrays
 
     def _write(self, i: int, obs: dict[str, np.ndarray]) -> None:

@@ -30,3 +30,22 @@ def test_test_stream_does_not_count_and_state_round_trips():
         first = c.rollout(_random_policy(2)).seeds
         c.load_state_dict(state)
         assert (c.rollout(_random_policy(2)).seeds == first).all()
+
+
+def test_fast_observation_path_matches_the_env():
+    import pytest
+
+    from testbed.fastenv import speed_up
+
+    for name in ("FetchPush", "HandManipulateEgg"):
+        task = TASKS[name]
+        plain, fast = task.make_env().unwrapped, speed_up(task.make_env().unwrapped)
+        assert fast._utils is not plain._utils
+        rng = np.random.default_rng(0)
+        for env in (plain, fast):
+            env.reset(seed=4)
+        for _ in range(20):
+            a = rng.uniform(-1, 1, task.act_dim)
+            o1, o2 = plain.step(a)[0], fast.step(a)[0]
+            for k in o1:
+                assert o1[k] == pytest.approx(o2[k], abs=0), k
