@@ -14,7 +14,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from testbed.errors import UserError  # noqa: E402
-from testbed.registry import AGENTS, COMMANDS, PRESETS, load_plugins  # noqa: E402
+from testbed.registry import AGENTS, COMMANDS, PRESETS, SUBCOMMANDS, load_plugins  # noqa: E402
 from testbed.tasks import TASKS  # noqa: E402
 from testbed.types import Budget  # noqa: E402
 
@@ -165,8 +165,12 @@ def compare(
 
 def main() -> None:
     """Entry point: run the app, turning a UserError into one line on stderr and exit code 2."""
+    load_plugins()
+    for name, sub in SUBCOMMANDS.items():
+        app.add_typer(sub, name=name)
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)  # returns the code of a typer.Exit
+        sys.exit(rc if isinstance(rc, int) else 0)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

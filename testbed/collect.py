@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import mujoco
 import numpy as np
 
 from testbed.fastenv import speed_up
@@ -22,10 +23,20 @@ Policy = Callable[[Obs], np.ndarray]
 """Maps a batched observation to actions (B, A) in [-1, 1]."""
 
 
-class _Shared:
-    """Views of the shared step buffers for n envs: observation, goals, action, reward, success."""
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+"""What a recorded simulator state holds: everything mj_step reads, so mj_setState replays exactly."""
 
-    def __init__(self, task: Task, n: int, raw: dict[str, Any] | None = None, ctx: Any = None) -> None:
+
+def state_size(task: Task) -> int:
+    env = make_gym_env(task.env_id).unwrapped
+    return int(mujoco.mj_stateSize(env.model, STATE_SPEC))
+
+
+class _Shared:
+    """Views of the shared step buffers for n envs: observation, goals, action, reward, success, state."""
+
+    def __init__(self, task: Task, n: int, raw: dict[str, Any] | None = None, ctx: Any = None,
+                 n_state: int = 0) -> None:
         shapes = {
             "observation": (n, task.obs_dim),
             "achieved_goal": (n, task.goal_dim),
@@ -33,12 +44,14 @@ class _Shared:
             "action": (n, task.act_dim),
             "reward": (n,),
             "success": (n,),
+            "state": (n, n_state),
         }
         if raw is None:
             make = ctx.RawArray if ctx is not None else (lambda _t, size: bytearray(8 * size))
-            raw = {k: make("d", int(np.prod(s))) for k, s in shapes.items()}
+            raw = {k: make("d", max(1, int(np.prod(s)))) for k, s in shapes.items()}
         self.raw = raw
-        self.arrays = {k: np.frombuffer(raw[k], dtype=np.float64).reshape(s) for k, s in shapes.items()}
+        self.arrays = {k: np.frombuffer(raw[k], dtype=np.float64)[: int(np.prod(s))].reshape(s)
+                       for k, s in shapes.items()}
 
 
 class _EnvGroup:
@@ -47,10 +60,14 @@ class _EnvGroup:
     def __init__(self, task: Task, lo: int, hi: int, shared: _Shared) -> None:
         self.envs = [speed_up(make_gym_env(task.env_id).unwrapped) for _ in range(lo, hi)]
         self.lo, self.hi, self.a = lo, hi, shared.arrays
+        self.record = shared.arrays["state"].shape[1] > 0
 
     def _write(self, i: int, obs: dict[str, np.ndarray]) -> None:
         for key in ("observation", "achieved_goal", "desired_goal"):
             self.a[key][i] = obs[key]
+        if self.record:
+            env = self.envs[i - self.lo]
+            mujoco.mj_getState(env.model, env.data, self.a["state"][i], STATE_SPEC)
 
     def reset(self, seeds: np.ndarray) -> None:
         for j, env in enumerate(self.envs):
@@ -82,8 +99,8 @@ def _wait(conn: Any) -> Any:
     return conn.recv()
 
 
-def _worker(task: Task, lo: int, hi: int, raw: dict[str, Any], n: int, conn: Any) -> None:
-    group = _EnvGroup(task, lo, hi, _Shared(task, n, raw=raw))
+def _worker(task: Task, lo: int, hi: int, raw: dict[str, Any], n: int, n_state: int, conn: Any) -> None:
+    group = _EnvGroup(task, lo, hi, _Shared(task, n, raw=raw, n_state=n_state))
     conn.send("ready")
     while True:
         cmd, arg = _wait(conn)
@@ -100,9 +117,11 @@ class Collector:
 
     Every episode is reset with a seed drawn from the collector's own generators (one stream for
     training episodes, one for test episodes), so runs are reproducible and episodes replayable.
+    With record_states, episodes also carry the simulator state of every step (for demonstrations).
     """
 
-    def __init__(self, task: Task, n_envs: int = 2, n_workers: int = 2, seed: int = 0) -> None:
+    def __init__(self, task: Task, n_envs: int = 2, n_workers: int = 2, seed: int = 0,
+                 record_states: bool = False) -> None:
         if n_envs < 1:
             raise ValueError("n_envs must be >= 1")
         self.task, self.n_envs = task, n_envs
@@ -111,7 +130,8 @@ class Collector:
         self.rngs = {"train": np.random.default_rng([seed, 1]), "test": np.random.default_rng([seed, 2])}
         self._seeds = np.zeros(n_envs, np.int64)
         ctx = mp.get_context("spawn")
-        self.shared = _Shared(task, n_envs, ctx=ctx if self.n_workers else None)
+        n_state = state_size(task) if record_states else 0
+        self.shared = _Shared(task, n_envs, ctx=ctx if self.n_workers else None, n_state=n_state)
         # this process steps the first share of the envs itself while the workers step theirs,
         # which hides the workers' wake-up latency behind real work
         bounds = np.linspace(0, n_envs, self.n_workers + 2).astype(int) if self.n_workers else np.array([0, n_envs])
@@ -120,7 +140,8 @@ class Collector:
         self._procs: list[Any] = []
         for lo, hi in zip(bounds[1:-1], bounds[2:]):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(task, lo, hi, self.shared.raw, n_envs, child), daemon=True)
+            args = (task, lo, hi, self.shared.raw, n_envs, n_state, child)
+            proc = ctx.Process(target=_worker, args=args, daemon=True)
             proc.start()
             self._conns.append(parent)
             self._procs.append(proc)
@@ -150,10 +171,13 @@ class Collector:
         act = np.zeros((b, t_max, task.act_dim), np.float32)
         rew = np.zeros((b, t_max), np.float32)
         suc = np.zeros((b, t_max), np.float32)
-        o = self._obs()
         a_shared = self.shared.arrays
+        states = np.zeros((b, t_max + 1, a_shared["state"].shape[1])) if a_shared["state"].shape[1] else None
+        o = self._obs()
         for t in range(t_max):
             obs[:, t], ach[:, t], des[:, t] = o["observation"], o["achieved_goal"], o["desired_goal"]
+            if states is not None:
+                states[:, t] = a_shared["state"]
             action = np.clip(np.asarray(policy(o), np.float32), -1.0, 1.0)
             act[:, t] = action
             a_shared["action"][:] = action
@@ -161,9 +185,11 @@ class Collector:
             o = self._obs()
             rew[:, t], suc[:, t] = a_shared["reward"], a_shared["success"]
         obs[:, t_max], ach[:, t_max] = o["observation"], o["achieved_goal"]
+        if states is not None:
+            states[:, t_max] = a_shared["state"]
         if stream == "train":
             self.env_steps += b * t_max
-        return Episodes(obs, ach, des, act, rew, suc, seeds)
+        return Episodes(obs, ach, des, act, rew, suc, seeds, states)
 
     def state_dict(self) -> dict[str, Any]:
         return {"env_steps": self.env_steps, "rngs": {k: r.bit_generator.state for k, r in self.rngs.items()}}

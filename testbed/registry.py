@@ -32,6 +32,8 @@ AGENTS: dict[str, AgentSpec] = {}
 PRESETS: dict[str, Any] = {}
 COMMANDS: dict[str, Callable[..., Any]] = {}
 """Extra CLI actions registered by plugins (e.g. "compare"), looked up by the CLI by name."""
+SUBCOMMANDS: dict[str, Any] = {}
+"""Typer apps registered by plugins, mounted by the CLI as `testbed <name> ...` (e.g. "demos")."""
 
 
 def register_agent(spec: AgentSpec) -> None:

@@ -17,7 +17,8 @@ class Episodes(NamedTuple):
 
     obs (B, T+1, D), achieved (B, T+1, G), desired (B, T, G), actions (B, T, A),
     rewards (B, T), success (B, T) (the env's is_success after each step),
-    seeds (B,) the reset seed of each episode.
+    seeds (B,) the reset seed of each episode, states (B, T+1, S) the MuJoCo integration state
+    (mj_getState) before each step and after the last, when the collector records it, else None.
     """
 
     obs: np.ndarray
@@ -27,6 +28,7 @@ class Episodes(NamedTuple):
     rewards: np.ndarray
     success: np.ndarray
     seeds: np.ndarray
+    states: np.ndarray | None = None
 
     @property
     def n_steps(self) -> int:

@@ -1,0 +1,173 @@
+"""Demonstrations as real Minari datasets: write, read, list, and replay-verify.
+
+Datasets live in $MINARI_DATASETS_PATH (default ~/.minari/datasets) with ids like
+`fetch-push/scripted-v0`. Observations are kept whole as dicts (observation, achieved_goal,
+desired_goal), so HER can relabel demos; each episode keeps its reset seed, and its infos hold the
+env's is_success and the MuJoCo integration state of every step, so it can be replayed exactly.
+Written without minari's DataCollector (which needs jax), from EpisodeBuffers.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from importlib.metadata import version
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from testbed.collect import STATE_SPEC
+from testbed.errors import UserError
+from testbed.tasks import Task
+from testbed.types import Episodes
+
+ID_RE = re.compile(r"^[a-z0-9][a-z0-9_.-]*/[a-z0-9][a-z0-9_.-]*-v\d+$")
+
+
+def default_id(task: Task, expert: str) -> str:
+    """fetch-push/scripted-v0 style: the task in kebab case, the expert, version 0."""
+    kebab = re.sub(r"(?<!^)(?=[A-Z])", "-", task.name.replace("-dense", "")).lower()
+    suffix = "-dense" if task.reward_type == "dense" else ""
+    return f"{kebab}{suffix}/{expert}-v0"
+
+
+def datasets_path() -> str:
+    """Where Minari keeps datasets: $MINARI_DATASETS_PATH, else ~/.minari/datasets."""
+    import os
+
+    return os.environ.get("MINARI_DATASETS_PATH", os.path.expanduser("~/.minari/datasets"))
+
+
+def _local_ids() -> set[str]:
+    import minari
+
+    return set(minari.list_local_datasets())
+
+
+def next_free_id(dataset_id: str) -> str:
+    """The same name with the first version number not yet used locally."""
+    stem, v = dataset_id.rsplit("-v", 1)
+    taken = _local_ids()
+    n = int(v)
+    while f"{stem}-v{n}" in taken:
+        n += 1
+    return f"{stem}-v{n}"
+
+
+def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, noise: float) -> Any:
+    """Create the Minari dataset `dataset_id` from batches of episodes; refuses an id that exists."""
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    if not ID_RE.match(dataset_id):
+        raise UserError(f"dataset id {dataset_id!r} must look like namespace/name-v0 (lower case)")
+    if dataset_id in _local_ids():
+        raise UserError(f"dataset {dataset_id!r} exists and is never overwritten; next free id: "
+                        f"{next_free_id(dataset_id)}")
+    buffers, successes = [], []
+    for batch in episodes:
+        for b in range(batch.actions.shape[0]):
+            t = batch.actions.shape[1]
+            desired = np.concatenate([batch.desired[b], batch.desired[b, -1:]])
+            infos = {"is_success": np.concatenate([[0.0], batch.success[b]])}
+            if batch.states is not None:
+                infos["state"] = batch.states[b]
+            buffers.append(EpisodeBuffer(
+                id=len(buffers), seed=int(batch.seeds[b]),
+                observations={"observation": batch.obs[b].astype(np.float64),
+                              "achieved_goal": batch.achieved[b].astype(np.float64),
+                              "desired_goal": desired.astype(np.float64)},
+                actions=batch.actions[b].astype(np.float32),
+                rewards=batch.rewards[b].astype(np.float64).tolist(),
+                terminations=[False] * t, truncations=[False] * (t - 1) + [True], infos=infos,
+            ))
+            successes.append(float(batch.success[b, -1]))
+    with warnings.catch_warnings():  # minari asks for an e-mail address and a code permalink
+        warnings.simplefilter("ignore", UserWarning)
+        dataset = minari.create_dataset_from_buffers(
+            dataset_id, buffers, env=task.env_id, algorithm_name=expert, author="manipulation-testbed",
+            description=f"{task.name} demonstrations by {expert} (action noise {noise}), written by the testbed",
+        )
+    dataset.storage.update_metadata({
+        "testbed_task": task.name, "testbed_expert": expert, "testbed_noise": noise,
+        "testbed_success_rate": float(np.mean(successes)),
+        "testbed_versions": {p: version(p) for p in ("mujoco", "gymnasium-robotics", "minari", "numpy")},
+    })
+    return dataset
+
+
+def load(dataset_id: str) -> Any:
+    """minari.load_dataset, with a UserError for a missing or unreadable dataset."""
+    import minari
+
+    if dataset_id not in _local_ids():
+        raise UserError(f"no local dataset {dataset_id!r}; local datasets: {', '.join(sorted(_local_ids())) or 'none'}"
+                        " (see `testbed demos list`)")
+    try:
+        dataset = minari.load_dataset(dataset_id)
+        next(iter(dataset.iterate_episodes()))  # the episode data is read lazily: touch it now
+        return dataset
+    except Exception as e:  # h5py / json errors of a damaged dataset
+        raise UserError(f"dataset {dataset_id!r} is corrupt or unreadable ({type(e).__name__})") from None
+
+
+def to_episodes(dataset: Any, task: Task) -> Episodes:
+    """Every episode of a Minari dataset for `task` as one Episodes batch (shapes checked)."""
+    spec = dataset.spec.env_spec
+    if spec is not None and spec.id != task.env_id:
+        raise UserError(f"dataset {dataset.spec.dataset_id!r} is for {spec.id}, not {task.env_id} ({task.name})")
+    eps = list(dataset.iterate_episodes())
+    meta = list(dataset.storage.get_episode_metadata(range(dataset.total_episodes)))
+    obs, ach, des, act, rew, suc, seeds = [], [], [], [], [], [], []
+    for ep in eps:
+        o = ep.observations
+        if not isinstance(o, dict) or o["observation"].shape[1:] != (task.obs_dim,) or \
+                o["achieved_goal"].shape[1:] != (task.goal_dim,) or ep.actions.shape[1:] != (task.act_dim,):
+            raise UserError(f"dataset {dataset.spec.dataset_id!r} has other observation or action shapes than "
+                            f"{task.name}")
+        if ep.actions.shape[0] != task.horizon:
+            raise UserError(f"dataset {dataset.spec.dataset_id!r} has an episode of {ep.actions.shape[0]} steps; "
+                            f"{task.name} episodes have {task.horizon}")
+        obs.append(o["observation"])
+        ach.append(o["achieved_goal"])
+        des.append(o["desired_goal"][:-1])
+        act.append(ep.actions)
+        rew.append(ep.rewards)
+        info = ep.infos or {}
+        suc.append(np.asarray(info.get("is_success", np.zeros(task.horizon + 1)))[1:])
+        seed = meta[len(seeds)].get("seed")
+        seeds.append(-1 if seed is None else int(seed))
+    f32 = np.float32
+    return Episodes(np.array(obs, f32), np.array(ach, f32), np.array(des, f32), np.array(act, f32),
+                    np.array(rew, f32), np.array(suc, f32), np.array(seeds))
+
+
+def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int]:
+    """Replay every episode from its reset seed with its actions; (episodes matching, episodes).
+
+    The reset must give the recorded first observation; the recorded first state is then loaded too,
+    because the solver's warm start (not part of a reset) carries over from the episode before.
+    Observations are stored in float32, so they are compared to a relative tolerance `tol`; recorded
+    states are float64 and must match to 1e-9.
+    """
+    env = task.make_env().unwrapped
+    good = 0
+    seeds = dataset.storage.get_episode_metadata(range(dataset.total_episodes))
+    for ep, meta in zip(dataset.iterate_episodes(), seeds):
+        obs, _ = env.reset(seed=int(meta["seed"]))
+        ok = np.allclose(obs["observation"], ep.observations["observation"][0], rtol=tol, atol=tol)
+        states = (ep.infos or {}).get("state")
+        state = np.zeros(mujoco.mj_stateSize(env.model, STATE_SPEC))
+        if states is not None:
+            mujoco.mj_setState(env.model, env.data, np.asarray(states[0], np.float64), STATE_SPEC)
+        for t, a in enumerate(ep.actions):
+            if not ok:
+                break
+            obs, *_ = env.step(a.astype(np.float64))  # as the collector steps: float64 actions
+            ok = np.allclose(obs["observation"], ep.observations["observation"][t + 1], rtol=tol, atol=tol)
+            if states is not None:
+                mujoco.mj_getState(env.model, env.data, state, STATE_SPEC)
+                ok = ok and np.allclose(state, states[t + 1], rtol=0, atol=1e-9)
+        good += bool(ok)
+    return good, dataset.total_episodes

@@ -1,0 +1,73 @@
+"""Demonstration datasets end to end: collect with the CLI, load with minari, replay exactly, bad input."""
+
+import os
+import subprocess
+import sys
+
+import minari
+import pytest
+
+from demos import dataset as ds
+from testbed.errors import UserError
+from testbed.tasks import get_task
+from tests.helpers import cli
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("minari")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MINARI_DATASETS_PATH", str(path))
+    res = cli("demos", "collect", "--task", "FetchPickAndPlace", "--episodes", "6", "--noise", "0.05")
+    assert res.returncode == 0, res.stderr
+    yield path
+    mp.undo()
+
+
+def test_collected_dataset_is_a_real_minari_dataset(store):
+    assert "fetch-pick-and-place/scripted-v0" in minari.list_local_datasets()
+    data = minari.load_dataset("fetch-pick-and-place/scripted-v0")
+    assert data.total_episodes == 6 and data.total_steps == 300
+    ep = next(data.iterate_episodes())
+    assert set(ep.observations) == {"observation", "achieved_goal", "desired_goal"}
+    assert ep.infos["state"].shape[0] == 51
+    assert data.storage.metadata["testbed_task"] == "FetchPickAndPlace"
+    episodes = ds.to_episodes(data, get_task("FetchPickAndPlace"))
+    assert episodes.obs.shape == (6, 51, 25) and (episodes.seeds >= 0).all()
+
+
+def test_verify_replays_exactly_and_catches_tampering(store):
+    res = cli("demos", "verify", "fetch-pick-and-place/scripted-v0")
+    assert res.returncode == 0 and "6/6 episodes replay exactly" in res.stdout, res.stdout + res.stderr
+    data = minari.load_dataset("fetch-pick-and-place/scripted-v0")
+    good, total = ds.verify(data, get_task("FetchPickAndPlace"))
+    assert good == total == 6
+    # a dataset claiming another reset seed does not replay (written by another process: this one
+    # holds minari's read handle)
+    path = next((store / "fetch-pick-and-place").rglob("main_data.hdf5"))
+    code = f"import h5py; f = h5py.File({str(path)!r}, 'r+'); f['episode_0'].attrs['seed'] = 12345; f.close()"
+    env = {**os.environ, "HDF5_USE_FILE_LOCKING": "FALSE"}
+    assert subprocess.run([sys.executable, "-c", code], env=env).returncode == 0
+    res = cli("demos", "verify", "fetch-pick-and-place/scripted-v0")
+    assert res.returncode == 1 and "5/6 episodes replay exactly" in res.stdout, res.stdout + res.stderr
+
+
+def test_bad_dataset_input(store):
+    res = cli("demos", "collect", "--task", "FetchPickAndPlace", "--episodes", "2",
+              "--id", "fetch-pick-and-place/scripted-v0")
+    assert res.returncode == 2 and "never overwritten" in res.stderr and "scripted-v1" in res.stderr
+    res = cli("demos", "show", "fetch-push/none-v0")
+    assert res.returncode == 2 and "no local dataset" in res.stderr
+    with pytest.raises(UserError, match="is for FetchPickAndPlace-v4, not FetchPush-v4"):
+        ds.to_episodes(minari.load_dataset("fetch-pick-and-place/scripted-v0"), get_task("FetchPush"))
+    res = cli("demos", "collect", "--task", "HandManipulateEgg", "--episodes", "2")
+    assert res.returncode == 2 and "no scripted expert" in res.stderr
+
+
+def test_corrupt_dataset_is_one_clear_line(store, tmp_path):
+    res = cli("demos", "collect", "--task", "FetchReach", "--episodes", "2", "--id", "fetch-reach/broken-v0")
+    assert res.returncode == 0, res.stderr
+    path = next((store / "fetch-reach").rglob("main_data.hdf5"))
+    path.write_bytes(b"garbage" * 100)
+    res = cli("demos", "show", "fetch-reach/broken-v0")
+    assert res.returncode == 2 and "corrupt" in res.stderr and "Traceback" not in res.stderr
