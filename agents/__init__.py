@@ -2,6 +2,7 @@
 
 from dataclasses import dataclass
 
+from agents.bc import BCAgent, BCConfig
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from agents.ppo import PPOAgent, PPOConfig
 from testbed.registry import AgentSpec, register_agent
@@ -26,5 +27,7 @@ for _spec in [
     AgentSpec("sac_her", "model-free", "SAC + HER (entropy-tuned Gaussian actor)", OffPolicyConfig, _offpolicy("sac")),
     AgentSpec("ppo", "model-free", "PPO (GAE, clipped objective), goal-conditioned", PPOConfig,
               lambda task, cfg, seed: PPOAgent(task, cfg, seed)),
+    AgentSpec("bc", "imitation", "goal-conditioned behaviour cloning from a Minari dataset (--demos ID)", BCConfig,
+              lambda task, cfg, seed: BCAgent(task, cfg, seed)),
 ]:
     register_agent(_spec)

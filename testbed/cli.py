@@ -77,13 +77,14 @@ def train(
     steps: int | None = typer.Option(None, help="budget of env steps: stop at the first epoch end at or past it"),
     out: Path | None = typer.Option(None, help="run directory (default: a new folder under runs/)"),
     resume: Path | None = typer.Option(None, help="continue the killed or finished run in this directory"),
+    demos: str | None = typer.Option(None, help="demonstration dataset id, for agents that learn from demos"),
 ) -> None:
     """Train one agent on one task. Extra arguments `field=value` override config fields."""
     from testbed import runs
     from testbed.train import from_run_dir, resolve
     from testbed.train import train as run_training
 
-    overrides = list(ctx.args)
+    overrides = list(ctx.args) + ([f"demos={demos}"] if demos else [])
     if resume is not None:
         run = from_run_dir(resume)
         for label, given, recorded in (("task", task, run.task.name), ("agent", agent, run.spec.name)):

@@ -32,8 +32,9 @@ class TrainConfig:
     """extra processes stepping envs beside the main one (0: all in this process)"""
     n_test: int = 10
     """test episodes with the deterministic policy after every epoch"""
-    torch_threads: int = 0
-    """torch intra-op threads; 0 = one per core"""
+    torch_threads: int = 1
+    """torch intra-op threads (0 = one per core). One is the default: with two, updates on 2 cores are only
+    ~15% faster, and any other busy process makes OpenMP's spinning threads up to 10x slower"""
 
     def __post_init__(self) -> None:
         if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0:
@@ -116,8 +117,8 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None,
     """
     torch.set_num_threads(run.train_cfg.torch_threads or os.cpu_count() or 1)
     seed_everything(run.seed)
+    agent = make_agent(run)  # before the run folder exists: an agent's bad input leaves nothing behind
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    agent = make_agent(run)
     collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed)
     rows: list[dict[str, Any]] = []
     wall_before = 0.0

@@ -1,0 +1,31 @@
+"""Behaviour cloning on 100 scripted FetchReach demonstrations reaches test success >= 0.9."""
+
+import pytest
+
+from tests.helpers import cli
+
+
+def test_bc_on_scripted_reach_demos(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    res = cli("demos", "collect", "--task", "FetchReach", "--episodes", "100")
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "bc"
+    res = cli("train", "--task", "FetchReach", "--agent", "bc", "--demos", "fetch-reach/scripted-v0",
+              "--epochs", "3", "--out", str(out), "passes=5")
+    assert res.returncode == 0, res.stderr
+    import csv
+
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert max(float(r["test_success_rate"]) for r in rows) >= 0.9
+    assert float(rows[-1]["val_loss"]) < float(rows[0]["bc_loss"])
+
+
+@pytest.mark.parametrize("args, needle", [
+    ([], "needs a dataset"),
+    (["--demos", "fetch-reach/none-v0"], "no local dataset"),
+])
+def test_bc_bad_dataset(tmp_path, monkeypatch, args, needle):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    res = cli("train", "--task", "FetchReach", "--agent", "bc", "--epochs", "1", "--out", str(tmp_path / "r"), *args)
+    assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, res.stderr
