@@ -34,6 +34,12 @@ def _physics_rate(env_id: str, seconds: float, out: mp.Queue) -> None:
         spent[0] += time.perf_counter() - t
 
     inner._mujoco_step = timed_step
+    n, _ = _random_steps(env, seconds)
+    out.put(n / spent[0])
+
+
+def _random_steps(env: object, seconds: float) -> tuple[int, float]:
+    """Step env with random actions for `seconds`; (steps, elapsed seconds)."""
     env.reset(seed=0)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
@@ -41,7 +47,7 @@ def _physics_rate(env_id: str, seconds: float, out: mp.Queue) -> None:
         n += 1
         if term or trunc:
             env.reset()
-    out.put(n / spent[0])
+    return n, time.perf_counter() - t0
 
 
 def physics_floor(env_id: str, seconds: float, procs: int) -> float:
@@ -59,15 +65,8 @@ def physics_floor(env_id: str, seconds: float, procs: int) -> float:
 def env_rate(env_id: str, seconds: float) -> float:
     from testbed.tasks import make_gym_env
 
-    env = make_gym_env(env_id)
-    env.reset(seed=0)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        _, _, term, trunc, _ = env.step(env.action_space.sample())
-        n += 1
-        if term or trunc:
-            env.reset()
-    return n / (time.perf_counter() - t0)
+    n, elapsed = _random_steps(make_gym_env(env_id), seconds)
+    return n / elapsed
 
 
 def collector_rate(task_name: str, n_envs: int, n_workers: int, seconds: float) -> float:

@@ -39,7 +39,7 @@ def datasets_path() -> str:
     return os.environ.get("MINARI_DATASETS_PATH", os.path.expanduser("~/.minari/datasets"))
 
 
-def _local_ids() -> set[str]:
+def local_ids() -> set[str]:
     import minari
 
     return set(minari.list_local_datasets())
@@ -48,7 +48,7 @@ def _local_ids() -> set[str]:
 def next_free_id(dataset_id: str) -> str:
     """The same name with the first version number not yet used locally."""
     stem, v = dataset_id.rsplit("-v", 1)
-    taken = _local_ids()
+    taken = local_ids()
     n = int(v)
     while f"{stem}-v{n}" in taken:
         n += 1
@@ -62,7 +62,7 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
 
     if not ID_RE.match(dataset_id):
         raise UserError(f"dataset id {dataset_id!r} must look like namespace/name-v0 (lower case)")
-    if dataset_id in _local_ids():
+    if dataset_id in local_ids():
         raise UserError(f"dataset {dataset_id!r} exists and is never overwritten; next free id: "
                         f"{next_free_id(dataset_id)}")
     buffers, successes = [], []
@@ -101,8 +101,8 @@ def load(dataset_id: str) -> Any:
     """minari.load_dataset, with a UserError for a missing or unreadable dataset."""
     import minari
 
-    if dataset_id not in _local_ids():
-        raise UserError(f"no local dataset {dataset_id!r}; local datasets: {', '.join(sorted(_local_ids())) or 'none'}"
+    if dataset_id not in local_ids():
+        raise UserError(f"no local dataset {dataset_id!r}; local datasets: {', '.join(sorted(local_ids())) or 'none'}"
                         " (see `testbed demos list`)")
     try:
         dataset = minari.load_dataset(dataset_id)
