@@ -137,7 +137,7 @@ class BCAgent:
                     self.opt.zero_grad(set_to_none=True)
                     loss.backward()
                     self.opt.step()
-                    losses.append(loss.item())
+                    losses.append(loss.detach().item())
             with torch.no_grad():
                 val = self.policy.loss(xv, av).item()
             if val < self.best_val - 1e-6:

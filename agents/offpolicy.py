@@ -157,7 +157,7 @@ class OffPolicyAgent:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
-        losses = {"critic_loss": critic_loss.item() / q.shape[0], "q_mean": q[0].mean().item()}
+        losses = {"critic_loss": critic_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item()}
         self.updates += 1
         if self.updates % self.rule.delay(self.cfg) == 0:
             actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
@@ -167,7 +167,7 @@ class OffPolicyAgent:
                 p.grad = g
             self.actor_opt.step()
             self.rule.after_actor_step(self.nets, self.extra_opt, extra)
-            losses["actor_loss"] = actor_loss.item()
+            losses["actor_loss"] = actor_loss.detach().item()
         return losses
 
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:

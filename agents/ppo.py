@@ -158,9 +158,9 @@ class PPOAgent:
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
                 self.opt.step()
-                stats["policy_loss"] += pg.item()
-                stats["value_loss"] += vl.item()
-                stats["approx_kl"] += float((data["logp"][idx] - logp).mean())
+                stats["policy_loss"] += pg.detach().item()
+                stats["value_loss"] += vl.detach().item()
+                stats["approx_kl"] += (data["logp"][idx] - logp.detach()).mean().item()
                 steps += 1
         return {k: v / steps for k, v in stats.items()}
 
