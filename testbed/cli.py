@@ -99,7 +99,7 @@ def train(
             raise UserError("train needs --task and --agent (or --resume DIR)")
         budget = Budget(epochs if epochs is not None or steps is not None else 50, steps)
         run_dir = out or runs.default_run_dir(task, agent, seed)
-        if run_dir.exists() and (runs.holds_run(run_dir) or any(run_dir.iterdir())):
+        if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
             raise UserError(f"--out {run_dir} already exists and is not empty; choose another folder or --resume it")
         run = resolve(task, agent, seed, overrides, budget, run_dir)
     done = runs.read_metrics(run.run_dir) if resume else []

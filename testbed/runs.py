@@ -33,10 +33,6 @@ def default_run_dir(task: str, agent: str, seed: int, root: str | Path = "runs")
     return Path(root) / f"{task}__{agent}__{seed}__{stamp}"
 
 
-def holds_run(path: Path) -> bool:
-    return (path / "config.json").exists() or (path / "checkpoint.pt").exists()
-
-
 def _atomic_write(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:

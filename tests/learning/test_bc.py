@@ -5,20 +5,21 @@ import pytest
 from tests.helpers import cli
 
 
-def test_bc_on_scripted_reach_demos(tmp_path, monkeypatch):
+@pytest.mark.parametrize("head", ["mse", "gaussian"])
+def test_bc_on_scripted_reach_demos(tmp_path, monkeypatch, head):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     res = cli("demos", "collect", "--task", "FetchReach", "--episodes", "100")
     assert res.returncode == 0, res.stderr
     out = tmp_path / "bc"
     res = cli("train", "--task", "FetchReach", "--agent", "bc", "--demos", "fetch-reach/scripted-v0",
-              "--epochs", "3", "--out", str(out), "passes=5")
+              "--epochs", "3", "--out", str(out), "passes=5", f"head={head}")
     assert res.returncode == 0, res.stderr
     import csv
 
     with open(out / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     assert max(float(r["test_success_rate"]) for r in rows) >= 0.9
-    assert float(rows[-1]["val_loss"]) < float(rows[0]["bc_loss"])
+    assert float(rows[-1]["val_loss"]) < float(rows[0]["bc_loss"])  # it learned: held-out loss below the first epoch
 
 
 @pytest.mark.parametrize("args, needle", [
