@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -35,12 +36,26 @@ def tasks() -> None:
 
 
 @app.command()
-def agents() -> None:
-    """List the agents with their family."""
+def agents(
+    settings: str | None = typer.Option(None, help="list the settings (field=value overrides) of this agent"),
+) -> None:
+    """List the agents with their family, or one agent's settings with defaults."""
     load_plugins()
-    table = Table("agent", "family", "what")
-    for spec in AGENTS.values():
-        table.add_row(spec.name, spec.family, spec.summary)
+    if settings is None:
+        table = Table("agent", "family", "what")
+        for spec in AGENTS.values():
+            table.add_row(spec.name, spec.family, spec.summary)
+        console.print(table)
+        return
+    from testbed.config import field_docs
+    from testbed.registry import get_agent
+    from testbed.train import TrainConfig
+
+    table = Table("setting", "default", "what", title=f"settings of {settings} (train field=value ...)")
+    for cls in (TrainConfig, get_agent(settings).config_cls):
+        docs = field_docs(cls)
+        for f in dataclasses.fields(cls):
+            table.add_row(f.name, repr(f.default), docs.get(f.name, ""))
     console.print(table)
 
 
@@ -79,7 +94,8 @@ def train(
     resume: Path | None = typer.Option(None, help="continue the killed or finished run in this directory"),
     demos: str | None = typer.Option(None, help="demonstration dataset id, for agents that learn from demos"),
 ) -> None:
-    """Train one agent on one task. Extra arguments `field=value` override config fields."""
+    """Train one agent on one task. Extra arguments `field=value` override config fields
+    (`testbed agents --settings AGENT` lists them with their defaults)."""
     from testbed import runs
     from testbed.train import from_run_dir, resolve
     from testbed.train import train as run_training

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
+import textwrap
 import typing
 from typing import Any
 
@@ -57,6 +60,18 @@ def split_overrides(pairs: list[str], classes: dict[str, type]) -> dict[str, dic
             valid = sorted({f for cls in classes.values() for f in field_types(cls)})
             raise UserError(f"unknown setting {name!r}; valid settings: {', '.join(valid)}")
     return out
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of a dataclass (and of its dataclass bases)."""
+    docs: dict[str, str] = {}
+    for klass in reversed([k for k in cls.__mro__ if dataclasses.is_dataclass(k)]):
+        body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        for field, doc in zip(body, body[1:]):
+            if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name) and \
+                    isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
+                docs[field.target.id] = " ".join(str(doc.value.value).split())
+    return docs
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
