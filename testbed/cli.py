@@ -180,22 +180,28 @@ def compare(
     COMMANDS["compare"](PRESETS[preset], out, jobs or os.cpu_count() or 1, console)
 
 
+INTERRUPTED = 130
+INTERRUPT_HINT = "interrupted; a run continues from its last finished epoch with `testbed train --resume DIR`"
+
+
 def main() -> None:
     """Entry point: run the app, turning a UserError into one line on stderr and exit code 2."""
     load_plugins()
     for name, sub in SUBCOMMANDS.items():
         app.add_typer(sub, name=name)
     try:
-        rc = app(standalone_mode=False)  # returns the code of a typer.Exit
+        rc = app(standalone_mode=False)  # returns the code of a typer.Exit; typer turns Ctrl-C into 130
+        if rc == INTERRUPTED:
+            print(INTERRUPT_HINT, file=sys.stderr)
         sys.exit(rc if isinstance(rc, int) else 0)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     except (typer.Exit, SystemExit) as e:
         sys.exit(getattr(e, "exit_code", getattr(e, "code", 0)))
-    except typer.Abort:
-        print("aborted", file=sys.stderr)
-        sys.exit(130)
+    except (typer.Abort, KeyboardInterrupt):
+        print(INTERRUPT_HINT, file=sys.stderr)
+        sys.exit(INTERRUPTED)
     except typer.TyperException as e:  # usage errors of the parser: bad option values, unknown options
         message = e.format_message() if hasattr(e, "format_message") else str(e)
         print(f"error: {' '.join(message.split())}", file=sys.stderr)

@@ -8,6 +8,7 @@ stepped in this process (what a grid runner uses when it runs one job per core).
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import time
 from collections.abc import Callable
 from typing import Any
@@ -100,6 +101,7 @@ def _wait(conn: Any) -> Any:
 
 
 def _worker(task: Task, lo: int, hi: int, raw: dict[str, Any], n: int, n_state: int, conn: Any) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     group = _EnvGroup(task, lo, hi, _Shared(task, n, raw=raw, n_state=n_state))
     conn.send("ready")
     while True:

@@ -16,4 +16,4 @@ def cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess
 
 def popen(*args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "testbed.cli", *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, cwd=REPO)
+                            stderr=subprocess.PIPE, text=True, cwd=REPO)

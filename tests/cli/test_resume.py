@@ -4,6 +4,8 @@ import csv
 import signal
 import time
 
+import pytest
+
 from tests.helpers import cli, popen
 
 
@@ -15,7 +17,8 @@ def _epochs(run_dir):
         return [int(r["epoch"]) for r in csv.DictReader(f)]
 
 
-def test_kill_and_resume_loses_and_repeats_nothing(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_kill_and_resume_loses_and_repeats_nothing(tmp_path, sig):
     out = tmp_path / "run"
     args = ["train", "--task", "FetchReach", "--agent", "ddpg_her", "--epochs", "6", "--out", str(out),
             "n_cycles=2", "n_batches=20"]
@@ -24,8 +27,10 @@ def test_kill_and_resume_loses_and_repeats_nothing(tmp_path):
     while len(_epochs(out)) < 2 and time.time() < deadline:
         time.sleep(0.2)
     time.sleep(0.5)  # somewhere inside the next epoch
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    if sig == signal.SIGINT:  # Ctrl-C: one line, no traceback
+        assert proc.returncode == 130 and "--resume" in err and "Traceback" not in err, err
     done = _epochs(out)
     assert 2 <= len(done) < 6, done
     res = cli("train", "--resume", str(out))
