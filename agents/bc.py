@@ -21,6 +21,7 @@ from torch import nn
 from agents.nets import mlp
 from demos import dataset as ds
 from testbed.collect import Collector
+from testbed.config import require_positive
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
@@ -58,9 +59,7 @@ class BCConfig:
             raise ValueError(f"head must be one of {', '.join(HEADS)}, got {self.head!r}")
         if not 0.0 < self.val_frac < 1.0:
             raise ValueError("val_frac must be in (0, 1)")
-        for name in ("passes", "batch_size", "hidden", "layers", "patience"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
+        require_positive(self, "passes", "batch_size", "hidden", "layers", "patience")
 
 
 class BCPolicy(nn.Module):
@@ -115,9 +114,8 @@ class BCAgent:
         order = np.random.default_rng([self.seed, 13]).permutation(n)  # the same split on resume
         n_val = max(1, int(round(self.cfg.val_frac * n))) if n > 1 else 0
         val, train = order[:n_val], order[n_val:]
-        if self.obs_norm.count == 0:  # a restored agent keeps the normalisers it was trained with
-            self.obs_norm.update(eps.obs[train, :-1])
-            self.goal_norm.update(eps.desired[train])
+        self.obs_norm.update(eps.obs[train, :-1])  # the same split gives the same statistics on resume
+        self.goal_norm.update(eps.desired[train])
 
         def flat(idx: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
             obs = eps.obs[idx, :-1].reshape(-1, self.task.obs_dim)
@@ -164,4 +162,3 @@ class BCAgent:
         self.gen.set_state(state["gen"])
         self.epoch, self.best_val, self.bad_epochs = int(state["epoch"]), state["best_val"], state["bad_epochs"]
         self.best_state = state["best_state"]
-        self.data = self._load()  # re-normalise the demos with the restored statistics

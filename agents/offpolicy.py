@@ -17,6 +17,7 @@ import torch
 
 from agents.rules import RULES, Nets
 from testbed.collect import Collector
+from testbed.config import require_positive
 from testbed.normalizer import Normalizer
 from testbed.replay import EpisodeReplay, HerConfig
 from testbed.tasks import Task
@@ -74,9 +75,7 @@ class OffPolicyConfig:
 
     def __post_init__(self) -> None:
         HerConfig(self.her, self.her_k)  # validates
-        for name in ("n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
+        require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay")
         if self.n_cycles < 0:
             raise ValueError("n_cycles must be >= 0")
         if not 0.0 <= self.gamma < 1.0:

@@ -16,6 +16,7 @@ from torch import nn
 
 from agents.nets import mlp
 from testbed.collect import Collector
+from testbed.config import require_positive
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
@@ -55,9 +56,7 @@ class PPOConfig:
     """initial log std of the action noise"""
 
     def __post_init__(self) -> None:
-        for name in ("rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
+        require_positive(self, "rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.lr > 0):
             raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
 

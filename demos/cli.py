@@ -57,9 +57,7 @@ def collect(
         raise UserError(f"--noise must be >= 0, got {noise}")
     policy, name = _expert(t, expert)
     dataset_id = dataset_id or ds.default_id(t, name)
-    if dataset_id in ds.local_ids():
-        raise UserError(f"dataset {dataset_id!r} exists and is never overwritten; next free id: "
-                        f"{ds.next_free_id(dataset_id)}")
+    ds.refuse_existing(dataset_id)  # before collecting, not after
     rng = np.random.default_rng([seed, 3])
 
     def act(o: Obs) -> np.ndarray:

@@ -55,6 +55,13 @@ def next_free_id(dataset_id: str) -> str:
     return f"{stem}-v{n}"
 
 
+def refuse_existing(dataset_id: str) -> None:
+    """UserError if dataset_id exists locally: datasets are never overwritten."""
+    if dataset_id in local_ids():
+        raise UserError(f"dataset {dataset_id!r} exists and is never overwritten; next free id: "
+                        f"{next_free_id(dataset_id)}")
+
+
 def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, noise: float) -> Any:
     """Create the Minari dataset `dataset_id` from batches of episodes; refuses an id that exists."""
     import minari
@@ -62,9 +69,7 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
 
     if not ID_RE.match(dataset_id):
         raise UserError(f"dataset id {dataset_id!r} must look like namespace/name-v0 (lower case)")
-    if dataset_id in local_ids():
-        raise UserError(f"dataset {dataset_id!r} exists and is never overwritten; next free id: "
-                        f"{next_free_id(dataset_id)}")
+    refuse_existing(dataset_id)
     buffers, successes = [], []
     for batch in episodes:
         for b in range(batch.actions.shape[0]):

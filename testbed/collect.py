@@ -130,7 +130,6 @@ class Collector:
         self.n_workers = min(n_workers, n_envs)
         self.env_steps = 0
         self.rngs = {"train": np.random.default_rng([seed, 1]), "test": np.random.default_rng([seed, 2])}
-        self._seeds = np.zeros(n_envs, np.int64)
         ctx = mp.get_context("spawn")
         n_state = state_size(task) if record_states else 0
         self.shared = _Shared(task, n_envs, ctx=ctx if self.n_workers else None, n_state=n_state)

@@ -41,6 +41,13 @@ def build(cls: type, values: dict[str, Any], what: str) -> Any:
         raise UserError(f"bad {what} setting: {e}") from None
 
 
+def require_positive(cfg: Any, *names: str) -> None:
+    """Raise ValueError naming the first of cfg's integer fields `names` that is below 1."""
+    for name in names:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1")
+
+
 def split_overrides(pairs: list[str], classes: dict[str, type]) -> dict[str, dict[str, Any]]:
     """Parse `field=value` strings and route each to the config class that declares the field.
 
