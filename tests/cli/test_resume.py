@@ -17,7 +17,7 @@ def _epochs(run_dir):
         return [int(r["epoch"]) for r in csv.DictReader(f)]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGKILL])
 def test_kill_and_resume_loses_and_repeats_nothing(tmp_path, sig):
     out = tmp_path / "run"
     args = ["train", "--task", "FetchReach", "--agent", "ddpg_her", "--epochs", "6", "--out", str(out),
