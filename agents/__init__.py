@@ -3,6 +3,8 @@
 from dataclasses import dataclass
 
 from agents.bc import BCAgent, BCConfig
+from agents.ddpgfd import DDPGfDAgent, DDPGfDConfig
+from agents.her_bc import HerBCAgent, HerBCConfig
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from agents.ppo import PPOAgent, PPOConfig
 from testbed.registry import AgentSpec, register_agent
@@ -29,5 +31,9 @@ for _spec in [
               lambda task, cfg, seed: PPOAgent(task, cfg, seed)),
     AgentSpec("bc", "imitation", "goal-conditioned behaviour cloning from a Minari dataset (--demos ID)", BCConfig,
               lambda task, cfg, seed: BCAgent(task, cfg, seed)),
+    AgentSpec("her_bc", "rl+demos", "DDPG + HER + BC loss with Q-filter on demos (Nair et al.; --demos ID)",
+              HerBCConfig, lambda task, cfg, seed: HerBCAgent(task, cfg, seed)),
+    AgentSpec("ddpgfd", "rl+demos", "DDPGfD: prioritised replay keeping demos, n-step loss, L2, demo pretraining",
+              DDPGfDConfig, lambda task, cfg, seed: DDPGfDAgent(task, cfg, seed)),
 ]:
     register_agent(_spec)

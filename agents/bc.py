@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.nets import mlp
+from agents.nets import ACTIVATIONS, mlp
 from demos import dataset as ds
 from testbed.collect import Collector
 from testbed.config import require_positive
@@ -47,6 +47,8 @@ class BCConfig:
     """units per hidden layer"""
     layers: int = 3
     """hidden layers"""
+    activation: str = "relu"
+    """relu or tanh between hidden layers (tanh to fine-tune the policy with ppo: --init-from)"""
     val_frac: float = 0.1
     """fraction of episodes held out for validation"""
     patience: int = 3
@@ -57,6 +59,8 @@ class BCConfig:
             raise ValueError("bc needs a dataset: --demos ID (see `testbed demos list`)")
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}, got {self.head!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         if not 0.0 < self.val_frac < 1.0:
             raise ValueError("val_frac must be in (0, 1)")
         require_positive(self, "passes", "batch_size", "hidden", "layers", "patience")
@@ -68,7 +72,8 @@ class BCPolicy(nn.Module):
     def __init__(self, inp: int, act_dim: int, cfg: BCConfig) -> None:
         super().__init__()
         self.gaussian = cfg.head == "gaussian"
-        self.net = mlp(inp, act_dim * (2 if self.gaussian else 1), (cfg.hidden,) * cfg.layers)
+        self.net = mlp(inp, act_dim * (2 if self.gaussian else 1), (cfg.hidden,) * cfg.layers,
+                       ACTIVATIONS[cfg.activation])
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.net(x)

@@ -7,6 +7,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh}
+
 
 def mlp(inp: int, out: int, hidden: tuple[int, ...], act: type[nn.Module] = nn.ReLU) -> nn.Sequential:
     """inp -> hidden... -> out, activation between layers, none at the end."""

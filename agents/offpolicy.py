@@ -18,6 +18,7 @@ import torch
 from agents.rules import RULES, Nets
 from testbed.collect import Collector
 from testbed.config import require_positive
+from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.replay import EpisodeReplay, HerConfig
 from testbed.tasks import Task
@@ -135,42 +136,81 @@ class OffPolicyAgent:
     def observe(self, episodes: Episodes) -> None:
         """Store episodes and update the normalisers with what HER will show the networks."""
         self.replay.add(episodes)
+        self.update_normalisers(episodes)
+
+    def update_normalisers(self, episodes: Episodes) -> None:
         self.obs_norm.update(np.clip(episodes.obs, -self.cfg.clip_obs, self.cfg.clip_obs))
         goals = np.concatenate([episodes.desired.reshape(-1, self.task.goal_dim),
                                 episodes.achieved.reshape(-1, self.task.goal_dim)])
         self.goal_norm.update(np.clip(goals, -self.cfg.clip_obs, self.cfg.clip_obs))
 
+    def tensors(self, b: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A batch as network inputs: x (N, X), x2 (N, X), action (N, A), reward (N,)."""
+        return (self._inputs(b.obs, b.goal), self._inputs(b.next_obs, b.goal),
+                torch.from_numpy(b.action), torch.from_numpy(b.reward))
+
+    def td_target(self, x2: torch.Tensor, reward: torch.Tensor, discount: float | torch.Tensor) -> torch.Tensor:
+        """r + discount * V'(x2), clipped to the range the rewards allow. -> (N,)."""
+        with torch.no_grad():
+            v2 = self.rule.next_value(self.nets, self.targets, x2, self.cfg)
+            return (reward + discount * v2).clamp(*self.target_range)
+
+    def critic_step(self, loss: torch.Tensor) -> None:
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+
+    def actor_due(self) -> bool:
+        """Count one update; True when the actor moves on this one (TD3 delays it)."""
+        self.updates += 1
+        return self.updates % self.rule.delay(self.cfg) == 0
+
+    def actor_step(self, loss: torch.Tensor, extra: Any = None) -> None:
+        # gradients for the actor only: autograd skips the critic's weight gradients
+        params = list(self.nets.actor.parameters())
+        for p, g in zip(params, torch.autograd.grad(loss, params)):
+            p.grad = g
+        self.actor_opt.step()
+        self.rule.after_actor_step(self.nets, self.extra_opt, extra)
+
     def update(self) -> dict[str, float]:
         """One gradient step on a HER batch; returns losses."""
         b: Batch = self.replay.sample(self.cfg.batch_size, self.her, self.task.reward, self.rng)
-        x = self._inputs(b.obs, b.goal)
-        x2 = self._inputs(b.next_obs, b.goal)
-        a = torch.from_numpy(b.action)
-        r = torch.from_numpy(b.reward)
-        with torch.no_grad():
-            y = (r + self.gamma * self.rule.next_value(self.nets, self.targets, x2, self.cfg)).clamp(
-                *self.target_range
-            )
+        x, x2, a, r = self.tensors(b)
+        y = self.td_target(x2, r, self.gamma)
         q = self.nets.critic(x, a)
         critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
+        self.critic_step(critic_loss)
         losses = {"critic_loss": critic_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item()}
-        self.updates += 1
-        if self.updates % self.rule.delay(self.cfg) == 0:
+        if self.actor_due():
             actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
-            # gradients for the actor only: autograd skips the critic's weight gradients
-            params = list(self.nets.actor.parameters())
-            for p, g in zip(params, torch.autograd.grad(actor_loss, params)):
-                p.grad = g
-            self.actor_opt.step()
-            self.rule.after_actor_step(self.nets, self.extra_opt, extra)
+            self.actor_step(actor_loss, extra)
             losses["actor_loss"] = actor_loss.detach().item()
         return losses
 
+    def pretrain(self) -> None:
+        """Updates before the first rollout; none here (DDPGfD pretrains on its demos)."""
+
+    def init_policy(self, source: str, state: dict[str, Any]) -> None:
+        """Start from an imitation policy (`testbed train --init-from RUN`): copy a bc run's network into
+        the actor (an MSE head for DDPG/TD3, a Gaussian head for SAC), and its normalisers."""
+        if source != "bc" or not hasattr(self.nets.actor, "net"):
+            raise UserError(f"--init-from: {self.rule.__class__.__name__} agents start from a bc run, not {source!r}")
+        net = {k.removeprefix("net."): v for k, v in state["policy"].items()}
+        mine = self.nets.actor.net.state_dict()
+        if {k: tuple(v.shape) for k, v in net.items()} != {k: tuple(v.shape) for k, v in mine.items()}:
+            raise UserError(f"--init-from: the bc network has other layer sizes than this actor "
+                            f"(hidden={self.cfg.hidden}, layers={self.cfg.layers}); train bc with the same "
+                            f"hidden= and layers=, and head=mse for ddpg/td3 or head=gaussian for sac")
+        self.nets.actor.net.load_state_dict(net)
+        self.targets.actor.load_state_dict(self.nets.actor.state_dict())
+        self.obs_norm.load_state_dict(state["obs_norm"])
+        self.goal_norm.load_state_dict(state["goal_norm"])
+
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
         """Run epochs until the budget is reached, yielding after each."""
+        if self.epoch == 0 and self.updates == 0:
+            self.pretrain()
         while not budget.reached(self.epoch, collector.env_steps):
             final_success, returns, sums, counts = [], [], {}, {}
             for _ in range(self.n_cycles):

@@ -14,9 +14,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.nets import mlp
+from agents.nets import ACTIVATIONS, mlp
 from testbed.collect import Collector
 from testbed.config import require_positive
+from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
@@ -54,8 +55,14 @@ class PPOConfig:
     """gradient norm clip"""
     init_log_std: float = -0.5
     """initial log std of the action noise"""
+    activation: str = "tanh"
+    """tanh or relu between hidden layers"""
+    squash: bool = False
+    """tanh on the policy mean, as a bc network has (set by --init-from a bc run)"""
 
     def __post_init__(self) -> None:
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         require_positive(self, "rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.lr > 0):
             raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
@@ -67,12 +74,14 @@ class ActorCritic(nn.Module):
     def __init__(self, inp: int, act_dim: int, cfg: PPOConfig) -> None:
         super().__init__()
         hidden = (cfg.hidden,) * cfg.layers
-        self.pi = mlp(inp, act_dim, hidden, nn.Tanh)
-        self.v = mlp(inp, 1, hidden, nn.Tanh)
+        self.pi = mlp(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
+        self.v = mlp(inp, 1, hidden, ACTIVATIONS[cfg.activation])
+        self.squash = cfg.squash
         self.log_std = nn.Parameter(torch.full((act_dim,), cfg.init_log_std))
 
     def dist(self, x: torch.Tensor) -> torch.distributions.Normal:
-        return torch.distributions.Normal(self.pi(x), self.log_std.exp())
+        mean = self.pi(x)
+        return torch.distributions.Normal(torch.tanh(mean) if self.squash else mean, self.log_std.exp())
 
     def value(self, x: torch.Tensor) -> torch.Tensor:
         return self.v(x).squeeze(-1)
@@ -178,6 +187,23 @@ class PPOAgent:
             yield EpochStats(self.epoch, collector.env_steps, float(np.mean(np.concatenate(success))),
                              float(np.mean(np.concatenate(returns))),
                              {k: float(np.mean([lo[k] for lo in losses])) for k in losses[0]})
+
+    def init_policy(self, source: str, state: dict[str, Any]) -> None:
+        """Start from an imitation policy (`testbed train --init-from RUN`): copy a bc run's network into
+        the policy mean (the Gaussian head's mean half), and its normalisers."""
+        if source != "bc":
+            raise UserError(f"--init-from: ppo starts from a bc run, not {source!r}")
+        net = {k.removeprefix("net."): v.clone() for k, v in state["policy"].items()}
+        last = max(int(k.split(".")[0]) for k in net)
+        a = self.task.act_dim
+        net[f"{last}.weight"], net[f"{last}.bias"] = net[f"{last}.weight"][:a], net[f"{last}.bias"][:a]
+        mine = self.net.pi.state_dict()
+        if {k: tuple(v.shape) for k, v in net.items()} != {k: tuple(v.shape) for k, v in mine.items()}:
+            raise UserError(f"--init-from: the bc network has other layer sizes than ppo's policy "
+                            f"(hidden={self.cfg.hidden}, layers={self.cfg.layers})")
+        self.net.pi.load_state_dict(net)
+        self.obs_norm.load_state_dict(state["obs_norm"])
+        self.goal_norm.load_state_dict(state["goal_norm"])
 
     def state_dict(self) -> dict[str, Any]:
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(), "obs_norm": self.obs_norm.state_dict(),

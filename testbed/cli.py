@@ -16,7 +16,7 @@ from rich.table import Table  # noqa: E402
 
 from testbed.errors import UserError  # noqa: E402
 from testbed.registry import AGENTS, COMMANDS, PRESETS, SUBCOMMANDS, load_plugins  # noqa: E402
-from testbed.tasks import TASKS  # noqa: E402
+from testbed.tasks import TASKS, get_task  # noqa: E402
 from testbed.types import Budget  # noqa: E402
 
 app = typer.Typer(
@@ -93,6 +93,8 @@ def train(
     out: Path | None = typer.Option(None, help="run directory (default: a new folder under runs/)"),
     resume: Path | None = typer.Option(None, help="continue the killed or finished run in this directory"),
     demos: str | None = typer.Option(None, help="demonstration dataset id, for agents that learn from demos"),
+    init_from: Path | None = typer.Option(None, help="start from the policy of this run (e.g. a bc run), then "
+                                          "fine-tune; its hidden/layers/activation are taken over"),
 ) -> None:
     """Train one agent on one task. Extra arguments `field=value` override config fields
     (`testbed agents --settings AGENT` lists them with their defaults)."""
@@ -106,8 +108,8 @@ def train(
         for label, given, recorded in (("task", task, run.task.name), ("agent", agent, run.spec.name)):
             if given is not None and given != recorded:
                 raise UserError(f"--resume {resume}: that run is {label} {recorded!r}, not {given!r}")
-        if overrides:
-            raise UserError("--resume takes no overrides; the run keeps the config it was started with")
+        if overrides or init_from is not None:
+            raise UserError("--resume takes no overrides or --init-from; the run keeps the config it was started with")
         if epochs is not None or steps is not None:
             run.budget = Budget(epochs, steps)
     else:
@@ -117,7 +119,14 @@ def train(
         run_dir = out or runs.default_run_dir(task, agent, seed)
         if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
             raise UserError(f"--out {run_dir} already exists and is not empty; choose another folder or --resume it")
+        if init_from is not None:
+            from testbed.registry import get_agent
+            from testbed.train import inherited_overrides, init_source
+
+            source, _ = init_source(init_from, get_task(task))
+            overrides = inherited_overrides(source, get_agent(agent), overrides) + overrides
         run = resolve(task, agent, seed, overrides, budget, run_dir)
+        run.init_from = str(init_from) if init_from is not None else None
     done = runs.read_metrics(run.run_dir) if resume else []
     bar = _Progress(run.budget, done)
     with bar.progress:

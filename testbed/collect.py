@@ -144,17 +144,29 @@ class Collector:
             args = (task, lo, hi, self.shared.raw, n_envs, n_state, child)
             proc = ctx.Process(target=_worker, args=args, daemon=True)
             proc.start()
+            child.close()  # only the worker holds its end: if it dies, recv() here raises EOFError
             self._conns.append(parent)
             self._procs.append(proc)
-        for conn in self._conns:
-            conn.recv()
+        for i in range(len(self._conns)):
+            self._receive(i)
+
+    def _receive(self, i: int) -> Any:
+        """Worker i's reply; a RuntimeError naming its exit code if it died instead of answering."""
+        try:
+            return _wait(self._conns[i])
+        except (EOFError, ConnectionResetError):
+            self._procs[i].join(timeout=5)
+            raise RuntimeError(f"collector worker {i} died (exit code {self._procs[i].exitcode})") from None
 
     def _call(self, cmd: str, *arg: Any) -> None:
-        for conn in self._conns:
-            conn.send((cmd, arg))
+        for i, conn in enumerate(self._conns):
+            try:
+                conn.send((cmd, arg))
+            except (BrokenPipeError, ConnectionResetError):
+                self._receive(i)  # raises the error that names the dead worker
         getattr(self._local, cmd)(*arg)
-        for conn in self._conns:
-            _wait(conn)
+        for i in range(len(self._conns)):
+            self._receive(i)
 
     def _obs(self) -> dict[str, np.ndarray]:
         a = self.shared.arrays

@@ -80,9 +80,14 @@ class EpisodeReplay:
         """n transitions, a fraction relabelled by `her`, rewards from one call of reward_fn."""
         if self.size == 0:
             raise RuntimeError("sample() on an empty replay buffer")
-        t_max = self.horizon
         ep = rng.integers(0, self.size, size=n)
-        t = rng.integers(0, t_max, size=n)
+        t = rng.integers(0, self.horizon, size=n)
+        return self.gather(ep, t, her, reward_fn, rng)
+
+    def gather(self, ep: np.ndarray, t: np.ndarray, her: HerConfig, reward_fn: RewardFn,
+               rng: np.random.Generator) -> Batch:
+        """The transitions at episode slots ep (N,) and steps t (N,), goals relabelled by `her`."""
+        n, t_max = ep.shape[0], self.horizon
         goal = self.desired[ep, t].copy()
         relabel = rng.random(n) < her.relabel_fraction
         if relabel.any():
@@ -104,6 +109,19 @@ class EpisodeReplay:
             next_obs=self.obs[ep, t + 1],
             next_achieved=next_achieved,
         )
+
+    def n_step(self, ep: np.ndarray, t: np.ndarray, goal: np.ndarray, n: int, gamma: float,
+               reward_fn: RewardFn) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """n-step returns towards `goal` (N, G) from (ep, t), cut at the horizon (a truncation, so it
+        bootstraps there). -> return (N,), the observation to bootstrap from (N, D), its discount (N,)."""
+        steps = np.minimum(n, self.horizon - t)  # (N,) rewards summed, >= 1
+        k = np.arange(n)
+        tk = np.minimum(t[:, None] + 1 + k, self.horizon)  # (N, n) achieved index after each step
+        r = np.asarray(reward_fn(self.achieved[ep[:, None], tk].reshape(-1, goal.shape[1]),
+                                 np.repeat(goal, n, axis=0)), np.float32).reshape(-1, n)
+        valid = k[None, :] < steps[:, None]
+        ret = (r * valid * gamma ** k[None, :]).sum(1).astype(np.float32)
+        return ret, self.obs[ep, t + steps], (gamma**steps).astype(np.float32)
 
     def all_episodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(obs, achieved, desired, actions) of every held episode, oldest first not guaranteed."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +62,8 @@ class Run:
     agent_cfg: Any
     budget: Budget
     run_dir: Path
+    init_from: str | None = None
+    """the run directory whose policy this run starts from (--init-from), if any"""
 
     def config(self) -> dict[str, Any]:
         return {
@@ -71,6 +73,7 @@ class Run:
             "budget": {"epochs": self.budget.epochs, "env_steps": self.budget.env_steps},
             "train": to_dict(self.train_cfg),
             "agent_config": to_dict(self.agent_cfg),
+            "init_from": self.init_from,
         }
 
 
@@ -96,7 +99,7 @@ def from_run_dir(run_dir: Path) -> Run:
         spec = get_agent(cfg["agent"])
         return Run(get_task(cfg["task"]), spec, int(cfg["seed"]), build(TrainConfig, cfg["train"], "train"),
                    build(spec.config_cls, cfg["agent_config"], cfg["agent"]),
-                   Budget(cfg["budget"]["epochs"], cfg["budget"]["env_steps"]), run_dir)
+                   Budget(cfg["budget"]["epochs"], cfg["budget"]["env_steps"]), run_dir, cfg.get("init_from"))
     except KeyError as e:
         raise UserError(f"{run_dir}/config.json lacks {e}; it was not written by this testbed") from None
 
@@ -108,8 +111,28 @@ def make_agent(run: Run) -> Any:
 OnEpoch = Callable[[dict[str, Any]], None]
 
 
-def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None,
-          init_state: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+def init_source(source_dir: Path, task: Task) -> tuple[Run, dict[str, Any]]:
+    """The run and agent state that --init-from names; it must be of the same task (sparse or dense)."""
+    source = from_run_dir(source_dir)
+    if source.task.name.removesuffix("-dense") != task.name.removesuffix("-dense"):
+        raise UserError(f"--init-from {source_dir} was trained on {source.task.name}, not {task.name}")
+    return source, runs.load_checkpoint(source_dir)["agent"]
+
+
+INHERITED = ("hidden", "layers", "activation")
+"""Network fields a fine-tuned agent takes from the run it starts from, unless given on the command line."""
+
+
+def inherited_overrides(source: Run, target: AgentSpec, given: list[str]) -> list[str]:
+    """`field=value` overrides that give the target agent the source policy's network shape."""
+    names = {f.name for f in fields(target.config_cls)}
+    mine = {o.split("=", 1)[0].removeprefix("agent.") for o in given}
+    src = to_dict(source.agent_cfg)
+    out = [f"{k}={src[k]}" for k in INHERITED if k in names and k in src and k not in mine]
+    return out + (["squash=true"] if "squash" in names and "squash" not in mine else [])
+
+
+def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> list[dict[str, Any]]:
     """Train until the budget, writing a row and a checkpoint per epoch. Returns the metric rows.
 
     With resume, continues from run_dir/checkpoint.pt (or from scratch if the run died before its
@@ -118,6 +141,11 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None,
     torch.set_num_threads(run.train_cfg.torch_threads or os.cpu_count() or 1)
     seed_everything(run.seed)
     agent = make_agent(run)  # before the run folder exists: an agent's bad input leaves nothing behind
+    if run.init_from is not None and not resume:
+        source, state = init_source(Path(run.init_from), run.task)
+        if not hasattr(agent, "init_policy"):
+            raise UserError(f"agent {run.spec.name!r} cannot start from another run (--init-from)")
+        agent.init_policy(source.spec.name, state)
     run.run_dir.mkdir(parents=True, exist_ok=True)
     collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed)
     rows: list[dict[str, Any]] = []
@@ -131,8 +159,6 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None,
         rows, wall_before = state["metrics"], float(state["wall_s"])
         runs.write_metrics(run.run_dir, rows)
     else:
-        if init_state is not None:
-            agent.load_state_dict(init_state)
         runs.write_config(run.run_dir, run.config())
     start = time.perf_counter()
     try:

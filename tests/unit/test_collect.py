@@ -49,3 +49,19 @@ def test_fast_observation_path_matches_the_env():
             o1, o2 = plain.step(a)[0], fast.step(a)[0]
             for k in o1:
                 assert o1[k] == pytest.approx(o2[k], abs=0), k
+
+
+def test_a_dead_worker_is_an_error_not_a_hang():
+    import os
+    import signal
+
+    import pytest
+
+    c = Collector(TASKS["FetchReach"], n_envs=2, n_workers=1, seed=0)
+    try:
+        os.kill(c._procs[0].pid, signal.SIGKILL)
+        c._procs[0].join(timeout=5)
+        with pytest.raises(RuntimeError, match="worker 0 died"):
+            c.rollout(lambda o: np.zeros((2, 4), np.float32))
+    finally:
+        c.close()

@@ -1,0 +1,100 @@
+"""DDPG + HER with demonstrations, as Nair et al. (2018) "Overcoming exploration with demonstrations".
+
+Every update draws a batch from the agent's replay and a second batch from a replay that holds the
+demos; the critic learns on both. The actor loss adds a behaviour-cloning term on the demo batch,
+and the Q-filter keeps it only where the critic rates the demo action above the actor's own action,
+so the policy can outgrow imperfect demos. Resets to demo states (the paper's third idea) are not
+implemented.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from demos import dataset as ds
+from testbed.config import require_positive
+from testbed.replay import EpisodeReplay, HerConfig
+from testbed.tasks import Task
+from testbed.types import Batch, Episodes
+
+
+@dataclass(frozen=True)
+class HerBCConfig(OffPolicyConfig):
+    """DDPG+HER settings plus the demonstration terms."""
+
+    demos: str = ""
+    """Minari dataset id of the demonstrations (required), e.g. fetch-pick-and-place/scripted-v0"""
+    demo_batch_size: int = 128
+    """demo transitions in every update, beside batch_size agent transitions"""
+    bc_weight: float = 1.0
+    """weight of the BC loss against the DDPG actor loss"""
+    q_filter: bool = True
+    """clone a demo action only where Q(s, a_demo) > Q(s, pi(s))"""
+    demo_her: str = "none"
+    """relabelling of demo goals: none keeps the goal the demo pursued (future, final, episode: as her)"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.demos:
+            raise ValueError(f"{type(self).__name__} needs a dataset: --demos ID (see `testbed demos list`)")
+        HerConfig(self.demo_her, self.her_k)
+        require_positive(self, "demo_batch_size")
+        if self.bc_weight < 0:
+            raise ValueError("bc_weight must be >= 0")
+
+
+def load_demos(task: Task, dataset_id: str) -> Episodes:
+    """Every episode of the dataset (a missing, corrupt or other-task dataset raises UserError)."""
+    return ds.to_episodes(ds.load(dataset_id), task)
+
+
+def demo_replay(task: Task, episodes: Episodes) -> EpisodeReplay:
+    """A replay holding exactly the demo episodes, never overwritten."""
+    replay = EpisodeReplay(episodes.actions.shape[0] * task.horizon, task.horizon, task.obs_dim, task.goal_dim,
+                           task.act_dim)
+    replay.add(episodes)
+    return replay
+
+
+def concat(a: Batch, b: Batch) -> Batch:
+    return Batch(*(np.concatenate([x, y]) for x, y in zip(a, b)))
+
+
+class HerBCAgent(OffPolicyAgent):
+    """DDPG + HER + BC loss with Q-filter on a demo batch."""
+
+    def __init__(self, task: Task, cfg: HerBCConfig, seed: int = 0) -> None:
+        super().__init__(task, cfg, "ddpg", seed)
+        episodes = load_demos(task, cfg.demos)  # fails here, before any training, on a bad dataset
+        self.demos = demo_replay(task, episodes)
+        self.demo_her = HerConfig(cfg.demo_her, cfg.her_k)
+        self.update_normalisers(episodes)  # the demos count; restored from the checkpoint on resume
+
+    def update(self) -> dict[str, float]:
+        cfg = self.cfg
+        rl = self.replay.sample(cfg.batch_size, self.her, self.task.reward, self.rng)
+        demo = self.demos.sample(cfg.demo_batch_size, self.demo_her, self.task.reward, self.rng)
+        x, x2, a, r = self.tensors(concat(rl, demo))
+        y = self.td_target(x2, r, self.gamma)
+        q = self.nets.critic(x, a)[0]
+        critic_loss = ((q - y) ** 2).mean()
+        self.critic_step(critic_loss)
+        losses = {"critic_loss": critic_loss.detach().item(), "q_mean": q.detach().mean().item()}
+        if self.actor_due():
+            pi = self.nets.actor(x)
+            q_pi = self.nets.critic(x, pi)[0]
+            rl_loss = -q_pi.mean() + cfg.action_l2 * (pi**2).mean()
+            n = cfg.batch_size
+            keep = torch.ones(cfg.demo_batch_size)
+            if cfg.q_filter:
+                with torch.no_grad():
+                    keep = (self.nets.critic(x[n:], a[n:])[0] > q_pi[n:]).float()
+            bc_loss = (keep * ((pi[n:] - a[n:]) ** 2).sum(-1)).mean()
+            self.actor_step(rl_loss + cfg.bc_weight * bc_loss)
+            losses |= {"actor_loss": rl_loss.detach().item(), "bc_loss": bc_loss.detach().item(),
+                       "q_filter_pass": keep.mean().item()}
+        return losses
