@@ -1,0 +1,144 @@
+"""Time one plan of the sampling planners on a PETS-sized model cost, and one IPOPT MPC solve.
+
+    python bench/plan_speed.py [--threads 2] [--repeats 10] [--particles 1 5] [--skip-casadi]
+
+model cost: a synthetic FetchPush rollout (D=25, A=4): a 5-member ensemble of 4 hidden layers of 200
+SiLU units (PETS' size; inputs D + A = 29, outputs mean and log-variance, 2 x D) steps P x particles
+states through the 15 horizon steps, the rows split evenly over the members (as PETS' trajectory
+sampling does; padded to a multiple of 5), and the cost
+is the squared distance of the predicted achieved goal to a goal, summed over steps, averaged over
+particles. trivial cost: sum of squared actions, so the figure is the planner's own overhead.
+model alone: the model cost called iterations x on one (P, H, A) batch without a planner.
+casadi: a FetchReach-sized MPC (D=10, A=4, H=10, a residual 2 x 64 tanh MLP), warm-started solves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import casadi as ca
+import numpy as np
+import torch
+
+from planners import CasadiConfig, CasadiMPC, CEMConfig, ICEMConfig, MPPIConfig, RandomConfig, make_planner
+
+D, A, G, H, POP, ITERS, MEMBERS, HIDDEN, LAYERS = 25, 4, 3, 15, 500, 5, 5, 200, 4
+
+
+def ensemble_cost(particles: int, generator: torch.Generator):
+    """A TrajectoryCost (P, H, A) -> (P,) that rolls a random PETS-sized ensemble forward."""
+    sizes = [D + A] + [HIDDEN] * LAYERS + [2 * D]
+    weights = [torch.randn(MEMBERS, i, o, generator=generator) / i**0.5 for i, o in zip(sizes[:-1], sizes[1:])]
+    biases = [torch.zeros(MEMBERS, 1, o) for o in sizes[1:]]
+    obs = torch.randn(D, generator=generator) * 0.1
+    goal = torch.randn(G, generator=generator) * 0.1
+
+    def cost(seqs: torch.Tensor) -> torch.Tensor:
+        p = seqs.shape[0]
+        rows = p * particles
+        per = -(-rows // MEMBERS)  # rows per member, rounded up
+        act = torch.zeros(MEMBERS * per, H, A)
+        act[:rows] = seqs.repeat_interleave(particles, 0)
+        act = act.view(MEMBERS, per, H, A)
+        x = obs.expand(MEMBERS, per, D).contiguous()
+        total = torch.zeros(MEMBERS, per)
+        for h in range(H):
+            z = torch.cat([x, act[:, :, h]], -1)
+            for i, (w, b) in enumerate(zip(weights, biases)):
+                z = torch.baddbmm(b, z, w)
+                if i < LAYERS:
+                    z = torch.nn.functional.silu(z)
+            x = x + z[..., :D]  # the mean of the predicted change; the log-variance half is unused here
+            total += ((x[..., 3:6] - goal) ** 2).sum(-1)
+        return total.reshape(-1)[:rows].reshape(p, particles).mean(1)
+
+    return cost
+
+
+def time_plan(planner, cost, repeats: int) -> float:
+    """Median ms of planner.plan(cost), after one warm-up call."""
+    planner.plan(cost)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        planner.plan(cost)
+        times.append(time.perf_counter() - t)
+    return 1000 * statistics.median(times)
+
+
+def time_model(cost, calls: int, repeats: int) -> float:
+    seqs = torch.rand(POP, H, A) * 2 - 1
+    with torch.no_grad():
+        cost(seqs)
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            for _ in range(calls):
+                cost(seqs)
+            times.append(time.perf_counter() - t)
+    return 1000 * statistics.median(times)
+
+
+def casadi_solve_ms(repeats: int) -> tuple[float, float, int, int]:
+    """Median and max ms of warm-started solves along a closed loop, median iterations, failures."""
+    rng = np.random.default_rng(0)
+    d, a = 10, 4
+    w1, b1 = rng.normal(size=(64, d + a)) / np.sqrt(d + a), 0.1 * rng.normal(size=64)
+    w2, b2 = rng.normal(size=(64, 64)) / 8, 0.1 * rng.normal(size=64)
+    w3 = 0.1 * rng.normal(size=(d, 64)) / 8
+
+    def f(x, u):
+        h = ca.tanh(ca.mtimes(w2, ca.tanh(ca.mtimes(w1, ca.vertcat(x, u)) + b1)) + b2)
+        return x + ca.mtimes(w3, h)
+
+    planner = CasadiMPC(CasadiConfig(horizon=10), a, obs_dim=d, goal_dim=3, dynamics=f,
+                        stage_cost=lambda x, u, g: ca.sumsqr(x[:3] - g) + 0.01 * ca.sumsqr(u),
+                        terminal_cost=lambda x, g: 10 * ca.sumsqr(x[:3] - g))
+    x0 = 0.1 * rng.normal(size=d)
+    goal = x0[:3] + 0.1
+    times, iters = [], []
+    for _ in range(repeats + 1):
+        plan = planner.plan(x0, goal)
+        times.append(planner.last.seconds)
+        iters.append(planner.last.iterations)
+        x0 = planner.rollout(x0, plan)[1]
+    times = times[1:]  # the first solve is cold
+    return 1000 * statistics.median(times), 1000 * max(times), int(statistics.median(iters)), planner.failures
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--particles", type=int, nargs="+", default=[1, 5])
+    p.add_argument("--skip-casadi", action="store_true")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {args.threads} threads; P={POP}, H={H}, iterations={ITERS}")
+    planners = {
+        "cem": CEMConfig(horizon=H, population=POP, elites=50, iterations=ITERS),
+        "icem": ICEMConfig(horizon=H, population=POP, elites=50, iterations=ITERS),
+        "mppi": MPPIConfig(horizon=H, population=POP, iterations=ITERS),
+        "random": RandomConfig(horizon=H, population=POP, iterations=ITERS),
+    }
+    trivial = lambda seqs: (seqs**2).sum((1, 2))  # noqa: E731
+    for name, cfg in planners.items():
+        ms = time_plan(make_planner(name, cfg, A, 0), trivial, args.repeats)
+        print(f"{name:6s} trivial cost (planner overhead): {ms:7.2f} ms/plan")
+    for particles in args.particles:
+        cost = ensemble_cost(particles, torch.Generator().manual_seed(0))
+        model = time_model(cost, ITERS, args.repeats)
+        print(f"particles={particles} ({POP * particles} rows per step): model alone x{ITERS}: {model:7.1f} ms")
+        for name, cfg in planners.items():
+            ms = time_plan(make_planner(name, cfg, A, 0), cost, args.repeats)
+            print(f"  {name:6s} model cost: {ms:7.1f} ms/plan")
+    if not args.skip_casadi:
+        med, worst, iters, failures = casadi_solve_ms(args.repeats)
+        print(f"casadi FetchReach-sized MPC (D=10, A=4, H=10, 2x64 tanh): median {med:.1f} ms/solve, "
+              f"max {worst:.1f} ms, {iters} IPOPT iterations, {failures} failures")
+
+
+if __name__ == "__main__":
+    main()

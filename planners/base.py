@@ -1,0 +1,101 @@
+"""What every sampling planner shares: the common config fields, warm-start shifting, seeded noise.
+
+Shapes: P population, H horizon, A action size. Action sequences live in [-1, 1]; the cost closure
+(testbed.protocols.TrajectoryCost) maps (P, H, A) to (P,) costs, lower is better, and averages over
+model particles itself. Planners keep their tensors float32 on the CPU and run under torch.no_grad.
+The (P, H, A) tensor handed to the cost is a buffer the planner reuses: clone it to keep it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from testbed.config import require_positive
+from testbed.protocols import TrajectoryCost
+
+SHIFT_FILLS = ("zero", "repeat")
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Fields shared by the sampling planners (random, cem, icem, mppi)."""
+
+    horizon: int = 15
+    """planning horizon H, in env steps"""
+    population: int = 500
+    """action sequences sampled per iteration"""
+    iterations: int = 5
+    """optimisation iterations per plan"""
+    shift_fill: str = "zero"
+    """warm start: the step appended after shifting the last plan by one: zero (the action range's
+    centre, as in PETS and iCEM) or repeat (a copy of the last step)"""
+
+    def __post_init__(self) -> None:
+        require_positive(self, "horizon", "population", "iterations")
+        if self.shift_fill not in SHIFT_FILLS:
+            raise ValueError(f"shift_fill must be one of {', '.join(SHIFT_FILLS)}, not {self.shift_fill!r}")
+
+
+def shift(seq: Tensor, fill: str) -> Tensor:
+    """The sequence advanced by one step, the freed last step zero or a copy of the old last step.
+
+    seq (..., H, A) -> new (..., H, A).
+    """
+    last = seq[..., -1:, :] if fill == "repeat" else torch.zeros_like(seq[..., -1:, :])
+    return torch.cat([seq[..., 1:, :], last], dim=-2)
+
+
+def require_fraction(cfg: object, name: str, *, low: float = 0.0, high: float = 1.0, closed_high: bool = True) -> None:
+    """Raise ValueError unless low <= cfg.name <= high (or < high when closed_high is False)."""
+    v = getattr(cfg, name)
+    if not (low <= v <= high) or (not closed_high and v >= high):
+        bracket = "]" if closed_high else ")"
+        raise ValueError(f"{name} must be in [{low:g}, {high:g}{bracket}, not {v}")
+
+
+def evaluate(cost: TrajectoryCost, samples: Tensor) -> Tensor:
+    """cost(samples) checked to be (P,); NaN or +inf become the largest float, so they rank last."""
+    costs = cost(samples)
+    if costs.shape != samples.shape[:1]:
+        raise ValueError(f"the cost returned shape {tuple(costs.shape)}; expected ({samples.shape[0]},)")
+    big = torch.finfo(costs.dtype).max
+    return torch.nan_to_num(costs.float(), nan=big, posinf=big)
+
+
+class SamplingPlanner:
+    """State common to the sampling planners: the config, the action size, a seeded generator and
+    the warm start. A subclass keeps in `_warm` the (H, A) sequence the next plan should start from
+    (before shifting), or None after `reset`."""
+
+    def __init__(self, cfg: SamplingConfig, act_dim: int, seed: int = 0) -> None:
+        if act_dim < 1:
+            raise ValueError(f"act_dim must be >= 1, not {act_dim}")
+        self.cfg = cfg
+        self.act_dim = act_dim
+        self.generator = torch.Generator().manual_seed(seed)
+        self._warm: Tensor | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, A) of a plan."""
+        return self.cfg.horizon, self.act_dim
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the warm start (call at an episode start); reseed the generator when seed is given."""
+        self._warm = None
+        if seed is not None:
+            self.generator.manual_seed(seed)
+
+    def initial_mean(self) -> Tensor:
+        """(H, A): where the next plan starts: the last plan's sequence shifted by one step, or zeros."""
+        if self._warm is None:
+            return torch.zeros(self.shape)
+        return shift(self._warm, self.cfg.shift_fill)
+
+    @staticmethod
+    def _out(seq: Tensor) -> np.ndarray:
+        return seq.clamp(-1.0, 1.0).numpy().astype(np.float32, copy=True)
