@@ -31,7 +31,10 @@ class HerBCConfig(OffPolicyConfig):
     demo_batch_size: int = 128
     """demo transitions in every update, beside batch_size agent transitions"""
     bc_weight: float = 1.0
-    """weight of the BC loss against the DDPG actor loss"""
+    """weight of the BC loss (squared action error summed over action dims, mean over the demo batch)"""
+    rl_weight: float = 0.001
+    """weight of the DDPG actor loss (-Q + action_l2 term); Nair et al. keep it 1000x below the BC term,
+    so the actor clones the demos where the Q-filter passes and moves by the critic elsewhere"""
     q_filter: bool = True
     """clone a demo action only where Q(s, a_demo) > Q(s, pi(s))"""
     demo_her: str = "none"
@@ -43,8 +46,8 @@ class HerBCConfig(OffPolicyConfig):
             raise ValueError(f"{type(self).__name__} needs a dataset: --demos ID (see `testbed demos list`)")
         HerConfig(self.demo_her, self.her_k)
         require_positive(self, "demo_batch_size")
-        if self.bc_weight < 0:
-            raise ValueError("bc_weight must be >= 0")
+        if self.bc_weight < 0 or self.rl_weight < 0:
+            raise ValueError("bc_weight and rl_weight must be >= 0")
 
 
 def load_demos(task: Task, dataset_id: str) -> Episodes:
@@ -94,7 +97,7 @@ class HerBCAgent(OffPolicyAgent):
                 with torch.no_grad():
                     keep = (self.nets.critic(x[n:], a[n:])[0] > q_pi[n:]).float()
             bc_loss = (keep * ((pi[n:] - a[n:]) ** 2).sum(-1)).mean()
-            self.actor_step(rl_loss + cfg.bc_weight * bc_loss)
+            self.actor_step(cfg.rl_weight * rl_loss + cfg.bc_weight * bc_loss)
             losses |= {"actor_loss": rl_loss.detach().item(), "bc_loss": bc_loss.detach().item(),
                        "q_filter_pass": keep.mean().item()}
         return losses

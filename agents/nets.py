@@ -23,9 +23,9 @@ def mlp(inp: int, out: int, hidden: tuple[int, ...], act: type[nn.Module] = nn.R
 class DeterministicActor(nn.Module):
     """pi(x) = tanh(mlp(x)). x (B, X) -> action (B, A) in [-1, 1]."""
 
-    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...], act: type[nn.Module] = nn.ReLU) -> None:
         super().__init__()
-        self.net = mlp(inp, act_dim, hidden)
+        self.net = mlp(inp, act_dim, hidden, act)
 
     def forward(self, x: Tensor) -> Tensor:
         return torch.tanh(self.net(x))
@@ -34,9 +34,9 @@ class DeterministicActor(nn.Module):
 class SquashedGaussianActor(nn.Module):
     """tanh of a diagonal Gaussian (SAC). x (B, X) -> action (B, A), log-prob (B,)."""
 
-    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...], act: type[nn.Module] = nn.ReLU) -> None:
         super().__init__()
-        self.net = mlp(inp, 2 * act_dim, hidden)
+        self.net = mlp(inp, 2 * act_dim, hidden, act)
 
     def forward(self, x: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor]:
         mu, log_std = self.net(x).chunk(2, dim=-1)

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents.nets import ACTIVATIONS
 from agents.rules import RULES, Nets
 from testbed.collect import Collector
 from testbed.config import require_positive
@@ -53,6 +54,8 @@ class OffPolicyConfig:
     """units per hidden layer"""
     layers: int = 3
     """hidden layers per network"""
+    activation: str = "relu"
+    """relu or tanh between the actor's hidden layers (critics use relu)"""
     action_l2: float = 1.0
     """penalty on the squared pre-scaled action in the actor loss (DDPG/TD3)"""
     random_eps: float = 0.3
@@ -73,12 +76,17 @@ class OffPolicyConfig:
     """TD3: clip of that noise"""
     init_alpha: float = 0.1
     """SAC: initial entropy temperature (tuned towards entropy -|A| afterwards)"""
+    critic_warmup: int = 0
+    """cycles at the start in which only the critic learns: after --init-from, a random critic then
+    cannot undo the pretrained actor"""
 
     def __post_init__(self) -> None:
         HerConfig(self.her, self.her_k)  # validates
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay")
-        if self.n_cycles < 0:
-            raise ValueError("n_cycles must be >= 0")
+        if self.n_cycles < 0 or self.critic_warmup < 0:
+            raise ValueError("n_cycles and critic_warmup must be >= 0")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError("gamma must be in [0, 1)")
         if not 0.0 <= self.polyak <= 1.0:
@@ -163,6 +171,8 @@ class OffPolicyAgent:
     def actor_due(self) -> bool:
         """Count one update; True when the actor moves on this one (TD3 delays it)."""
         self.updates += 1
+        if self.updates <= self.cfg.critic_warmup * self.cfg.n_batches:
+            return False
         return self.updates % self.rule.delay(self.cfg) == 0
 
     def actor_step(self, loss: torch.Tensor, extra: Any = None) -> None:

@@ -11,7 +11,7 @@ from typing import Any, Protocol
 import torch
 from torch import Tensor, nn
 
-from agents.nets import Critics, DeterministicActor, SquashedGaussianActor, polyak_update
+from agents.nets import ACTIVATIONS, Critics, DeterministicActor, SquashedGaussianActor, polyak_update
 
 
 class Nets(nn.Module):
@@ -44,7 +44,8 @@ class DDPG:
     n_critics = 1
 
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
-        return Nets(DeterministicActor(inp, act_dim, hidden), Critics(inp, act_dim, hidden, self.n_critics))
+        actor = DeterministicActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
+        return Nets(actor, Critics(inp, act_dim, hidden, self.n_critics))
 
     def make_extra_opt(self, nets: Nets, cfg: Any) -> None:
         return None
@@ -90,7 +91,7 @@ class SAC:
 
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
         self.target_entropy = -float(act_dim)
-        actor = SquashedGaussianActor(inp, act_dim, hidden)
+        actor = SquashedGaussianActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
         return Nets(actor, Critics(inp, act_dim, hidden, 2), log_alpha=torch.log(torch.tensor(cfg.init_alpha)))
 
     def make_extra_opt(self, nets: Nets, cfg: Any) -> torch.optim.Optimizer:

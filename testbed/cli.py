@@ -158,7 +158,8 @@ def evaluate_cmd(
         agent.load_state_dict(state["agent"])
     except (KeyError, RuntimeError, ValueError) as e:
         raise UserError(f"checkpoint in {run_dir} does not fit agent {run.spec.name!r} ({type(e).__name__})") from None
-    with Collector(run.task, min(episodes, run.train_cfg.n_envs), run.train_cfg.n_workers, seed=run.seed + 10_000) as c:
+    with Collector(run.task, min(episodes, run.train_cfg.n_envs), run.train_cfg.n_workers, seed=run.seed + 10_000,
+                   record_states=run.spec.needs_states) as c:
         success, ret = evaluate(agent, c, episodes)
     console.print(f"{run.task.name} {run.spec.name}: test success {success:.2f}, return {ret:.2f} "
                   f"over {episodes} episodes")

@@ -169,8 +169,12 @@ class Collector:
             self._receive(i)
 
     def _obs(self) -> dict[str, np.ndarray]:
+        """What the policy sees; with record_states also "state" (B, S) float64, the MuJoCo state."""
         a = self.shared.arrays
-        return {k: a[k].astype(np.float32) for k in ("observation", "achieved_goal", "desired_goal")}
+        obs = {k: a[k].astype(np.float32) for k in ("observation", "achieved_goal", "desired_goal")}
+        if a["state"].shape[1]:
+            obs["state"] = a["state"].copy()
+        return obs
 
     def rollout(self, policy: Policy, stream: str = "train", seeds: np.ndarray | None = None) -> Episodes:
         """One full episode in every env, acting with `policy`. Counts env steps of the train stream."""

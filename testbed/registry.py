@@ -26,6 +26,8 @@ class AgentSpec:
     config_cls: type
     make: Callable[[Task, Any, int], Any]
     supports: Callable[[Task], bool] = lambda task: True
+    needs_states: bool = False
+    """the agent acts on MuJoCo states: the collector records them and passes them as obs["state"]"""
 
 
 AGENTS: dict[str, AgentSpec] = {}

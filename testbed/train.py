@@ -147,7 +147,8 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
             raise UserError(f"agent {run.spec.name!r} cannot start from another run (--init-from)")
         agent.init_policy(source.spec.name, state)
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed)
+    collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed,
+                          record_states=run.spec.needs_states)
     rows: list[dict[str, Any]] = []
     wall_before = 0.0
     ckpt_path = run.run_dir / "checkpoint.pt"
