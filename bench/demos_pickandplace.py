@@ -47,7 +47,8 @@ def main() -> None:
             if first[agent] is None and row["test_success_rate"] >= 0.9:
                 first[agent] = int(row["env_steps"])
     for agent, steps in first.items():
-        print(f"{agent}: env steps to test success 0.9: {steps if steps is not None else f'not reached in {args.steps}'}")
+        reached = steps if steps is not None else f"not reached in {args.steps}"
+        print(f"{agent}: env steps to test success 0.9: {reached}")
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ def bc_run(tmp_path_factory):
 @pytest.mark.parametrize("agent", ["ddpg_her", "ppo"])
 def test_fine_tuning_starts_from_the_bc_policy(bc_run, tmp_path, agent):
     # one tiny epoch: too little to learn FetchReach from scratch, so success comes from the bc weights
-    tiny = ["n_cycles=1", "n_batches=5", "critic_warmup=1"] if agent == "ddpg_her" else ["n_cycles=1", "rollouts_per_cycle=1",
-                                                                      "update_epochs=1"]
+    tiny = (["n_cycles=1", "n_batches=5", "critic_warmup=1"] if agent == "ddpg_her"
+            else ["n_cycles=1", "rollouts_per_cycle=1", "update_epochs=1"])
     out = tmp_path / agent
     res = cli("train", "--task", "FetchReach", "--agent", agent, "--epochs", "1", "--out", str(out),
               "--init-from", str(bc_run), *tiny)
