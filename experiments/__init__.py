@@ -3,7 +3,7 @@
 from pathlib import Path
 from typing import Any
 
-from experiments.grid import cells, prepare, run_grid
+from experiments.grid import cells, collect_demos, prepare, run_grid
 from experiments.presets import PRESETS, Preset
 from experiments.report import write_report
 from testbed.registry import COMMANDS
@@ -16,6 +16,7 @@ def compare(preset: Preset, out: Path | None, jobs: int, console: Any) -> Path:
 
     report_dir = out or Path("reports") / preset.name
     prepare(preset, report_dir)
+    collect_demos(preset, report_dir)
     todo = cells(preset)
     console.print(f"compare {preset.name}: {len(todo)} runs, {jobs} at a time, into {report_dir}")
     with Progress(console=console) as progress:

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
 from experiments.presets import Preset
 from testbed.errors import UserError
+from testbed.registry import get_agent
+from testbed.tasks import TASKS
 from testbed.train import resolve, train
-from testbed.types import Budget
 
 
 def cell_dir(report_dir: Path, task: str, agent: str, seed: int) -> Path:
@@ -23,14 +25,23 @@ def cells(preset: Preset) -> list[tuple[str, str, int]]:
     return [(t, a, s) for t in preset.tasks for a in preset.agents for s in preset.seeds]
 
 
-def _overrides(preset: Preset, jobs: int) -> list[str]:
+def demo_id(task: str) -> str:
+    """The id of the scripted demos a preset collects for `task`."""
+    from demos.dataset import default_id
+
+    return default_id(TASKS[task], "scripted")
+
+
+def _overrides(preset: Preset, jobs: int, task: str, agent: str) -> list[str]:
     # with one run per core, each run steps its envs in its own process and uses one torch thread
     per_run = ["n_workers=0", "torch_threads=1"] if jobs > 1 else []
-    return per_run + list(preset.overrides)
+    takes_demos = "demos" in {f.name for f in fields(get_agent(agent).config_cls)}
+    demos = [f"demos={demo_id(task)}"] if takes_demos and preset.demo_episodes else []
+    return per_run + demos + list(preset.overrides)
 
 
 def _run_cell(task: str, agent: str, seed: int, preset: Preset, run_dir: Path, jobs: int) -> tuple[str, str, int]:
-    run = resolve(task, agent, seed, _overrides(preset, jobs), Budget(epochs=preset.epochs), run_dir)
+    run = resolve(task, agent, seed, _overrides(preset, jobs, task, agent), preset.budget(), run_dir)
     train(run, resume=(run_dir / "config.json").exists())
     return task, agent, seed
 
@@ -38,7 +49,7 @@ def _run_cell(task: str, agent: str, seed: int, preset: Preset, run_dir: Path, j
 def prepare(preset: Preset, report_dir: Path) -> None:
     """Check every cell resolves and claim the report folder (or check it belongs to this preset)."""
     for task, agent, seed in cells(preset):
-        resolve(task, agent, seed, _overrides(preset, 2), Budget(epochs=preset.epochs), Path("unused"))
+        resolve(task, agent, seed, _overrides(preset, 2, task, agent), preset.budget(), Path("unused"))
     marker = report_dir / "preset.json"
     if report_dir.exists() and any(report_dir.iterdir()):
         if not marker.exists():
@@ -48,6 +59,20 @@ def prepare(preset: Preset, report_dir: Path) -> None:
         return
     report_dir.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(asdict(preset), indent=2))
+
+
+def collect_demos(preset: Preset, report_dir: Path) -> None:
+    """Scripted demos for every task of the preset, in the report's own Minari folder (kept for resumes)."""
+    if not preset.demo_episodes:
+        return
+    os.environ["MINARI_DATASETS_PATH"] = str((report_dir / "minari").resolve())  # the runs' processes inherit it
+    from demos.cli import collect
+    from demos.dataset import local_ids
+
+    for task in preset.tasks:
+        if demo_id(task) not in local_ids():
+            collect(task=task, expert="scripted", episodes=preset.demo_episodes, noise=0.0, only_success=False,
+                    dataset_id=demo_id(task), seed=0)
 
 
 def run_grid(preset: Preset, report_dir: Path, jobs: int, on_done: Any = None) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from testbed.tasks import TASKS
+from testbed.types import Budget
 
 
 @dataclass(frozen=True)
@@ -18,10 +19,18 @@ class Preset:
     seeds: tuple[int, ...]
     epochs: int
     overrides: tuple[str, ...] = field(default_factory=tuple)
+    steps: int | None = None
+    """budget in env steps for every run instead of epochs (epochs differ in size between families)"""
+    demo_episodes: int = 0
+    """scripted demos per task, collected into the report folder for the agents that take --demos"""
+
+    def budget(self) -> Budget:
+        return Budget(env_steps=self.steps) if self.steps else Budget(epochs=self.epochs)
 
 
 MODEL_FREE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "ppo")
 THESIS_AGENTS = ("ddpg", "ddpg_her", "ppo")
+FAMILIES = ("ddpg", "ddpg_her", "ppo", "mpc_mlp", "mpc_ensemble", "bc", "her_bc", "ddpgfd")
 
 PRESETS: dict[str, Preset] = {
     p.name: p
@@ -30,6 +39,9 @@ PRESETS: dict[str, Preset] = {
                ("FetchReach",), ("ddpg_her", "ppo"), (0,), 1, ("n_cycles=2",)),
         Preset("quick", "FetchReach sparse+dense, the five model-free agents, 2 seeds, 5 epochs (~5-10 min on 2 cores)",
                ("FetchReach", "FetchReach-dense"), MODEL_FREE, (0, 1), 5),
+        Preset("families", "FetchReach: the four families side by side (model-free, model-based, imitation, "
+               "RL+demos with 100 scripted demos), 1 seed, 3,000 env steps each",
+               ("FetchReach",), FAMILIES, (0,), 0, ("n_test=5",), steps=3000, demo_episodes=100),
         Preset("push", "FetchPush sparse+dense, ddpg / ddpg_her / ppo, 2 seeds, 20 epochs (~2 h on 2 cores)",
                ("FetchPush", "FetchPush-dense"), THESIS_AGENTS, (0, 1), 20),
         Preset("thesis", "the seed thesis grid: 6 tasks x sparse/dense x ddpg / ddpg_her / ppo, 350 epochs",

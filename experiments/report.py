@@ -55,16 +55,18 @@ def write_results(preset: Preset, report_dir: Path) -> list[dict]:
     return results
 
 
-def _mean_curve(runs: list[list[dict[str, float]]]) -> tuple[np.ndarray, np.ndarray]:
+def _mean_curve(runs: list[list[dict[str, float]]], x: str = "epoch") -> tuple[np.ndarray, np.ndarray]:
+    """x (first run's epoch or env_steps) (n,) and test success (seeds, n) over the epochs all seeds have."""
     n = min(len(r) for r in runs)
     s = np.array([[row["test_success_rate"] for row in r[:n]] for r in runs])
-    return np.array([row["epoch"] for row in runs[0][:n]]), s
+    return np.array([row[x] for row in runs[0][:n]]), s
 
 
 def write_markdown(preset: Preset, report_dir: Path, results: list[dict]) -> None:
     curves = _curves(preset, report_dir)
+    budget = f"{preset.steps} env steps" if preset.steps else f"{preset.epochs} epochs"
     lines = [f"# Comparison: preset `{preset.name}`", "", preset.summary, "",
-             f"Seeds {list(preset.seeds)}, {preset.epochs} epochs, {THRESHOLD:.0%} threshold. "
+             f"Seeds {list(preset.seeds)}, {budget} per run, {THRESHOLD:.0%} threshold. "
              "Test success is the success rate of the deterministic policy over the test episodes after each epoch.",
              "", "## Max test success rate (epoch first reached), seed-mean curve", ""]
     lines += ["| agent | " + " | ".join(preset.tasks) + " |", "|---" * (len(preset.tasks) + 1) + "|"]
@@ -91,7 +93,7 @@ def write_markdown(preset: Preset, report_dir: Path, results: list[dict]) -> Non
             steps = f"{int(np.median(hits))}" if hits else "not reached"
             lines.append(f"| {task} | {agent} | {final.mean():.2f} ± {final.std():.2f} | {steps} | "
                          f"{len(hits)}/{len(rs)} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
-    lines += ["", "![test success per epoch](success.png)", "",
+    lines += ["", "![test success against env steps](success.png)", "",
               "Files: `results.csv` (one row per run), `runs/<task>__<agent>__<seed>/metrics.csv` (one row per epoch)."]
     (report_dir / "report.md").write_text("\n".join(lines) + "\n")
 
@@ -111,11 +113,14 @@ def plot(preset: Preset, report_dir: Path) -> None:
         for agent in preset.agents:
             if (task, agent) not in curves:
                 continue
-            epochs, s = _mean_curve(curves[(task, agent)])
-            ax.plot(epochs, s.mean(0), label=agent)
-            ax.fill_between(epochs, s.min(0), s.max(0), alpha=0.2)
+            steps, s = _mean_curve(curves[(task, agent)], "env_steps")
+            if steps.max() == 0:  # learns from demos only (bc): its best success as a level
+                ax.axhline(s.mean(0).max(), linestyle="--", label=f"{agent} (no env steps)")
+                continue
+            ax.plot(steps, s.mean(0), label=agent)
+            ax.fill_between(steps, s.min(0), s.max(0), alpha=0.2)
         ax.set_title(task)
-        ax.set_xlabel("epoch")
+        ax.set_xlabel("env steps")
         ax.set_ylim(-0.05, 1.05)
     for ax in axes.flat[n:]:
         ax.axis("off")

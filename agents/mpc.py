@@ -1,0 +1,199 @@
+"""Model-predictive control on a world model: mpc_mlp, mpc_ensemble (PETS), mpc_oracle (the simulator).
+
+Each epoch collects `rollouts_per_epoch` rollouts of every env with the planner (the first
+`random_rollouts` with uniform random actions, to seed the model), then refits the model on all
+transitions so far; the shared loop tests the planner after every epoch. At every env step a
+planner per env optimises an action sequence against the goal-aware cost of world_models.cost and
+the first action is taken (receding horizon). The oracle plans on MuJoCo states, so its collector
+records them and hands them over as obs["state"].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+from planners import PLANNERS, make_planner
+from testbed.collect import Collector
+from testbed.config import build, require_positive, split_overrides
+from testbed.errors import UserError
+from testbed.protocols import Transitions
+from testbed.tasks import Task
+from testbed.types import Budget, Episodes, EpochStats, Obs
+from world_models.cost import SHAPINGS, make_cost
+from world_models.registry import get_model
+
+SAMPLING = ("random", "cem", "icem", "mppi")
+CASADI = "casadi"
+
+
+def _settings(text: str) -> list[str]:
+    """'a=1,b=2' -> ['a=1', 'b=2']."""
+    return [p for p in text.split(",") if p]
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Receding-horizon planning on a world model."""
+
+    planner: str = "cem"
+    """planner: random, cem, icem, mppi (sampling), or casadi (IPOPT on the mlp model's exact derivatives)"""
+    horizon: int = 10
+    """planning horizon in env steps"""
+    population: int = 200
+    """action sequences per planner iteration"""
+    iterations: int = 3
+    """planner iterations per env step"""
+    particles: int = 5
+    """model rollouts per sequence for a stochastic model (PETS uses 20); deterministic models use 1"""
+    shaping: str = "dense"
+    """planning cost on sparse tasks: dense adds minus the goal distance (see world_models.cost); none"""
+    random_rollouts: int = 1
+    """rollouts of every env with uniform random actions before planning starts"""
+    rollouts_per_epoch: int = 2
+    """rollouts of every env per epoch (2 x 2 envs x 50 steps = 200 env steps on Fetch)"""
+    action_noise: float = 0.0
+    """std of Gaussian noise on the planned action while exploring"""
+    model_settings: str = ""
+    """extra model config as comma-separated field=value, e.g. members=5,hidden=128"""
+    planner_settings: str = ""
+    """extra planner config as comma-separated field=value, e.g. elites=20,alpha=0.1"""
+
+    def __post_init__(self) -> None:
+        require_positive(self, "horizon", "population", "iterations", "particles", "rollouts_per_epoch")
+        if self.planner not in (*SAMPLING, CASADI):
+            raise ValueError(f"planner must be one of {', '.join((*SAMPLING, CASADI))}, not {self.planner!r}")
+        if self.shaping not in SHAPINGS:
+            raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, not {self.shaping!r}")
+        if self.random_rollouts < 0 or self.action_noise < 0:
+            raise ValueError("random_rollouts and action_noise must be >= 0")
+
+
+@dataclass(frozen=True)
+class OracleMPCConfig(MPCConfig):
+    """Planning on the simulator: no model to seed with random data."""
+
+    random_rollouts: int = 0
+    """rollouts of every env with uniform random actions before planning starts"""
+
+
+class MPCAgent:
+    """A world model (mlp, ensemble or mujoco), refitted every epoch, and one sampling planner per env."""
+
+    def __init__(self, task: Task, cfg: MPCConfig, model: str, seed: int = 0) -> None:
+        if task.goal_dim == 0:
+            raise UserError(f"mpc agents plan towards goals; {task.name} has none")
+        self.task, self.cfg, self.seed = task, cfg, seed
+        spec = get_model(model)
+        self.model_cfg = build(spec.config_cls, split_overrides(_settings(cfg.model_settings),
+                                                                {"m": spec.config_cls})["m"], f"model {model}")
+        self.model = spec.make(task, self.model_cfg, seed)
+        self.on_states = model == "mujoco"
+        if cfg.planner == CASADI and model != "mlp":
+            raise UserError(f"planner casadi needs the mlp model written as a casadi expression, not {model!r}")
+        planner_cls = PLANNERS[cfg.planner][0]
+        given = split_overrides(_settings(cfg.planner_settings), {"p": planner_cls})["p"]
+        common = {k: getattr(cfg, k) for k in ("horizon", "population", "iterations")
+                  if k in {f.name for f in fields(planner_cls)}}
+        self.planner_cfg = build(planner_cls, {**common, **given}, f"planner {cfg.planner}")
+        self.planners: list[Any] = []
+        self.gen = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng([seed, 17])
+        self.data: list[Episodes] = []
+        self.fitted = self.on_states  # the simulator needs no fitting
+        self.epoch = 0
+        self._t = 0  # steps into the current rollout: planners restart with every episode
+
+    def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
+        b = obs["desired_goal"].shape[0]
+        episode_start = self._t % self.task.horizon == 0
+        self._t += 1
+        if not self.fitted:
+            return self.rng.uniform(-1.0, 1.0, (b, self.task.act_dim)).astype(np.float32)
+        if len(self.planners) != b:
+            self.planners = [self._planner(i) for i in range(b)]
+        elif episode_start:
+            for p in self.planners:
+                p.reset()
+        start = obs["state"] if self.on_states else obs["observation"]
+        actions = np.zeros((b, self.task.act_dim), np.float32)
+        for i, planner in enumerate(self.planners):
+            if self.cfg.planner == CASADI:
+                actions[i] = planner.plan(start[i].astype(np.float64), obs["desired_goal"][i])[0]
+                continue
+            cost = make_cost(self.model, self.task, start[i], obs["desired_goal"][i], self.cfg.particles,
+                             self.cfg.shaping, self.gen)
+            actions[i] = planner.plan(cost)[0]
+        if explore and self.cfg.action_noise:
+            actions += self.cfg.action_noise * self.rng.standard_normal(actions.shape).astype(np.float32)
+        return np.clip(actions, -1.0, 1.0)
+
+    def _planner(self, i: int) -> Any:
+        if self.cfg.planner != CASADI:
+            return make_planner(self.cfg.planner, self.planner_cfg, self.task.act_dim, self.seed + i)
+        import casadi as ca
+
+        lo, hi = self.task.achieved_slice
+
+        def stage_cost(x: Any, u: Any, goal: Any) -> Any:  # squared goal distance, a little action effort
+            return ca.sumsqr(x[lo:hi] - goal) + 1e-3 * ca.sumsqr(u)
+
+        return make_planner(CASADI, self.planner_cfg, self.task.act_dim, self.seed + i, obs_dim=self.task.obs_dim,
+                            goal_dim=self.task.goal_dim, dynamics=self.model.to_casadi, stage_cost=stage_cost)
+
+    def _transitions(self) -> Transitions:
+        obs = np.concatenate([e.obs for e in self.data])  # (N_ep, T+1, D)
+        act = np.concatenate([e.actions for e in self.data])
+        d, a = obs.shape[-1], act.shape[-1]
+        return Transitions(obs[:, :-1].reshape(-1, d), act.reshape(-1, a), obs[:, 1:].reshape(-1, d))
+
+    def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
+        while not budget.reached(self.epoch, collector.env_steps):
+            success, returns = [], []
+            n = self.cfg.rollouts_per_epoch + (self.cfg.random_rollouts if self.epoch == 0 else 0)
+            for _ in range(n):
+                ep = collector.rollout(lambda o: self.act(o, explore=True))
+                self.data.append(Episodes(*(None if f is None else f for f in ep[:7])))
+                success.append(ep.success[:, -1])
+                returns.append(ep.rewards.sum(1))
+                if not self.fitted and len(self.data) >= max(1, self.cfg.random_rollouts):
+                    break  # enough random data: fit, then plan for the rest of the epoch
+            losses = self._fit()
+            while len(success) < n:
+                ep = collector.rollout(lambda o: self.act(o, explore=True))
+                self.data.append(Episodes(*(None if f is None else f for f in ep[:7])))
+                success.append(ep.success[:, -1])
+                returns.append(ep.rewards.sum(1))
+                losses = self._fit() if len(success) == n else losses
+            self.epoch += 1
+            yield EpochStats(self.epoch, collector.env_steps, float(np.mean(np.concatenate(success))),
+                             float(np.mean(np.concatenate(returns))), losses)
+
+    def _fit(self) -> dict[str, float]:
+        if self.on_states:
+            return {}
+        stats = self.model.fit(self._transitions())
+        self.fitted = True
+        out = {"model_train_loss": stats.train_loss, "model_val_loss": stats.val_loss,
+               "model_val_mse": stats.val_mse, "model_epochs": float(stats.epochs)}
+        if self.cfg.planner == CASADI:  # the NLP holds the model's weights: rebuild it at the next episode
+            out["casadi_failures"] = float(sum(p.failures for p in self.planners))
+            self.planners = []
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"model": self.model.state_dict() if hasattr(self.model, "state_dict") else None,
+                "data": [tuple(e) for e in self.data], "fitted": self.fitted, "epoch": self.epoch,
+                "gen": self.gen.get_state(), "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state["model"] is not None:
+            self.model.load_state_dict(state["model"])
+        self.data = [Episodes(*e) for e in state["data"]]
+        self.fitted, self.epoch = bool(state["fitted"]), int(state["epoch"])
+        self.gen.set_state(state["gen"])
+        self.rng.bit_generator.state = state["rng"]

@@ -1,0 +1,56 @@
+"""RL with demonstrations on FetchPickAndPlace: real training runs with 100 scripted demos."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from testbed.train import make_agent, resolve, train
+from testbed.types import Budget
+from tests.helpers import cli
+
+DEMOS = "fetch-pick-and-place/scripted-v0"
+
+
+@pytest.fixture(scope="module")
+def pnp_demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pnp")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
+    res = cli("demos", "collect", "--task", "FetchPickAndPlace", "--episodes", "100")
+    assert res.returncode == 0, res.stderr
+    yield root
+    mp.undo()
+
+
+def _run(agent: str, root: Path, epochs: int, *overrides: str) -> list[dict]:
+    demos = [f"demos={DEMOS}"] if agent != "ddpg_her" else []
+    run = resolve("FetchPickAndPlace", agent, 0, ["n_cycles=10", *demos, *overrides], Budget(epochs=epochs),
+                  root / f"{agent}_{epochs}")
+    return train(run)
+
+
+def test_her_bc_learns_pick_and_place_faster_than_ddpg_her(pnp_demos):
+    # 4,000 env steps each, same seed: far too few for ddpg_her, enough for the demos to show
+    with_demos = max(r["test_success_rate"] for r in _run("her_bc", pnp_demos, 4))
+    alone = max(r["test_success_rate"] for r in _run("ddpg_her", pnp_demos, 4))
+    assert with_demos >= 0.5 and with_demos >= alone + 0.3, (with_demos, alone)
+
+
+def test_ddpgfd_pretrains_on_demos_and_keeps_sampling_them(pnp_demos):
+    rows = _run("ddpgfd", pnp_demos, 1, "pretrain_steps=50", "n_cycles=2", "n_batches=10")
+    assert 0.0 < rows[0]["demo_fraction"] < 1.0  # demos and agent transitions are both drawn
+    run = resolve("FetchPickAndPlace", "ddpgfd", 0, [f"demos={DEMOS}"], Budget(epochs=1), pnp_demos / "x")
+    agent = make_agent(run)
+    assert agent.tree.total > 0 and agent.n_demo == 100 * 50
+    state = agent.state_dict()
+    other = make_agent(run)
+    other.load_state_dict(state)
+    assert np.array_equal(other.tree.tree, agent.tree.tree)
+
+
+@pytest.mark.parametrize("agent, needle", [("her_bc", "needs a dataset"), ("ddpgfd", "needs a dataset")])
+def test_demo_agents_refuse_to_start_without_demos(tmp_path, agent, needle):
+    res = cli("train", "--task", "FetchPickAndPlace", "--agent", agent, "--epochs", "1", "--out", str(tmp_path / "r"))
+    assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert not (tmp_path / "r").exists()

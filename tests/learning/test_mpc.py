@@ -1,0 +1,44 @@
+"""Model-based agents: real training runs on FetchReach with small budgets."""
+
+import pytest
+
+from testbed.errors import UserError
+from testbed.train import resolve, train
+from testbed.types import Budget
+
+
+def _train(agent: str, tmp_path, steps: int, *overrides: str) -> list[dict]:
+    run = resolve("FetchReach", agent, 0, ["n_test=5", *overrides], Budget(env_steps=steps), tmp_path / agent)
+    return train(run)
+
+
+def test_mpc_ensemble_reaches_0_8_on_fetch_reach_within_1000_steps(tmp_path):
+    rows = _train("mpc_ensemble", tmp_path, 300)  # 1 random + 2 planned rollouts of 2 envs
+    assert rows[-1]["env_steps"] <= 1000
+    assert max(r["test_success_rate"] for r in rows) >= 0.8, rows
+    assert rows[-1]["model_val_mse"] < 1e-3  # the gripper's motion is nearly linear in the action
+
+
+def test_mpc_mlp_with_the_casadi_planner_reaches_fetch_reach_goals(tmp_path):
+    rows = _train("mpc_mlp", tmp_path, 300, "planner=casadi", "horizon=5")
+    assert max(r["test_success_rate"] for r in rows) >= 0.8, rows
+    assert "casadi_failures" in rows[-1]
+
+
+@pytest.mark.parametrize("overrides, needle", [
+    (["horizon=0"], "horizon"),
+    (["population=0"], "population"),
+    (["planner=lbfgs"], "planner must be one of"),
+    (["planner_settings=elites=1000"], "elites"),
+    (["model_settings=members=0"], "members"),
+])
+def test_bad_planner_and_model_settings_are_one_line_errors(tmp_path, overrides, needle):
+    with pytest.raises((UserError, ValueError), match=needle):
+        run = resolve("FetchReach", "mpc_ensemble", 0, overrides, Budget(epochs=1), tmp_path / "r")
+        train(run)
+    assert not (tmp_path / "r").exists()
+
+
+def test_casadi_planner_needs_the_mlp_model(tmp_path):
+    with pytest.raises(UserError, match="casadi needs the mlp"):
+        train(resolve("FetchReach", "mpc_ensemble", 0, ["planner=casadi"], Budget(epochs=1), tmp_path / "r"))

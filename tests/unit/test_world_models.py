@@ -1,0 +1,336 @@
+"""The learned world models really learn, the GP is calibrated, the torch reward equals Task.reward,
+the planning cost prefers progress, and bad input gets clear errors."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from testbed.errors import UserError
+from testbed.protocols import Transitions
+from testbed.tasks import TASKS, Task
+from tests.helpers import cli
+from world_models import diagnostics as dg
+from world_models import reward as R
+from world_models.cli import model_check
+from world_models.common import NotFittedError
+from world_models.cost import CostConfig, make_cost
+from world_models.ensemble import EnsembleConfig, EnsembleModel
+from world_models.gp import GPConfig, GPModel, GPRegressor, rbf
+from world_models.ground_truth import MujocoModel, MujocoModelConfig, state_of
+from world_models.mlp import MLPConfig, MLPModel
+from world_models.registry import MODELS, get_model, make_model
+
+torch.set_num_threads(1)
+
+TOY = Task("toy", "", "toy", "dense", 10, 2, 2, 1, (0, 2), 0.05)
+"""A damped, rotating 2-D linear system x' = A x + B u: observation = goal = x, one action."""
+A_TOY = np.array([[0.95, 0.1], [-0.1, 0.9]])
+B_TOY = np.array([[0.0], [0.1]])
+
+
+def toy_data(n: int, seed: int, noise: float = 0.0, scale: float = 1.0) -> Transitions:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-scale, scale, (n, 2))
+    u = rng.uniform(-1, 1, (n, 1))
+    return Transitions(x, u, x @ A_TOY.T + u @ B_TOY.T + noise * rng.normal(size=(n, 2)))
+
+
+def t32(a: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=torch.float32)
+
+
+def test_mlp_fits_damped_linear_system():
+    model = MLPModel(TOY, MLPConfig(hidden=64, layers=2, max_epochs=150), seed=0)
+    stats = model.fit(toy_data(800, 0))
+    assert 1 <= stats.epochs <= 150 and stats.val_mse < 2e-5
+    test = toy_data(500, 1)
+    pred = model.step(t32(test.obs), t32(test.action)).numpy()
+    assert ((pred - test.next_obs) ** 2).mean() < 2e-5  # the "no change" guess scores ~5e-3
+    np.testing.assert_array_equal(model.achieved(t32(test.obs)).numpy(), test.obs.astype(np.float32))
+
+
+def test_mlp_casadi_export_equals_torch_forward_with_exact_jacobian():
+    ca = pytest.importorskip("casadi")
+    model = MLPModel(TOY, MLPConfig(hidden=32, layers=2, max_epochs=5), seed=1)
+    model.fit(toy_data(300, 2))
+    x, u = ca.MX.sym("x", 2), ca.MX.sym("u", 1)
+    expr = model.to_casadi(x, u)
+    f = ca.Function("f", [x, u], [expr])
+    jac = ca.Function("j", [x, u], [ca.jacobian(expr, ca.vertcat(x, u))])
+    f_sx = model.casadi_function("SX")
+    test = toy_data(20, 3, scale=1.5)
+    torch_next = model.step(t32(test.obs), t32(test.action)).numpy()
+    for i in range(20):
+        got = np.array(f(test.obs[i], test.action[i])).ravel()
+        np.testing.assert_allclose(got, torch_next[i], atol=1e-5)
+        np.testing.assert_allclose(np.array(f_sx(test.obs[i], test.action[i])).ravel(), got, atol=1e-12)
+    xu = torch.tensor(np.concatenate([test.obs[0], test.action[0]]), dtype=torch.float32)
+    torch_jac = torch.autograd.functional.jacobian(lambda v: model.step(v[None, :2], v[None, 2:])[0], xu)
+    np.testing.assert_allclose(np.array(jac(test.obs[0], test.action[0])), torch_jac.numpy(), atol=1e-4)
+
+
+def _toy_ensemble(propagation: str = "ts1") -> EnsembleModel:
+    cfg = EnsembleConfig(members=5, elites=3, hidden=64, layers=2, max_epochs=150, propagation=propagation)
+    model = EnsembleModel(TOY, cfg, seed=0)
+    model.fit(toy_data(800, 4, noise=0.01))
+    return model
+
+
+def test_ensemble_fits_and_is_more_uncertain_off_the_data():
+    model = _toy_ensemble("mean")
+    test = toy_data(400, 5)
+    pred = model.step(t32(test.obs), t32(test.action)).numpy()
+    assert ((pred - test.next_obs) ** 2).mean() < 5e-5  # the data noise has variance 1e-4 per dim
+    mean, var = model.predict(t32(test.obs), t32(test.action))
+    assert mean.shape == var.shape == (3, 400, 2)
+    on_total, on_spread = (var.mean(0) + mean.var(0)).mean(), mean.var(0).mean()
+    mean, var = model.predict(t32(test.obs * 4.0), t32(test.action))  # inputs outside the data's [-1, 1]
+    assert mean.var(0).mean() > 30 * on_spread  # the members disagree off the data
+    mean, var = model.predict(t32(test.obs * 10.0), t32(test.action))
+    assert (var.mean(0) + mean.var(0)).mean() > 10 * on_total
+    # the learned noise is about the data's (0.01^2 per dim)
+    assert 2e-5 < float(model.predict(t32(test.obs), t32(test.action))[1].mean()) < 5e-4
+    # the fast no-grad path (standardisation folded into the weights) equals the differentiable one
+    obs = t32(test.obs[:50]).requires_grad_()
+    grad_mean, grad_var = model.predict(obs, t32(test.action[:50]))
+    fast_mean, fast_var = model.predict(obs.detach(), t32(test.action[:50]))
+    assert grad_mean.requires_grad and not fast_mean.requires_grad
+    torch.testing.assert_close(fast_mean, grad_mean.detach(), atol=1e-6, rtol=1e-4)
+    torch.testing.assert_close(fast_var, grad_var.detach(), atol=1e-9, rtol=1e-4)
+
+
+def test_ensemble_propagation_modes_use_the_elites_as_documented():
+    model = _toy_ensemble("tsinf")
+    with torch.no_grad():  # silence the aleatoric noise, so a step shows which elite produced it
+        model.net.max_logvar.fill_(-40.0)
+        model.net.min_logvar.fill_(-50.0)
+    n, b = model.n_elites, 12
+    obs = t32(np.random.default_rng(0).uniform(-1, 1, (1, 2))).expand(b, -1)
+    act = torch.zeros(b, 1)
+    per_elite = obs[0] + model.predict(obs[:1], act[:1])[0][:, 0]  # (n, D): each elite's next obs
+    which = lambda nxt: torch.cdist(nxt, per_elite).argmin(1)  # noqa: E731
+    nxt = model.step(obs, act, torch.Generator().manual_seed(0))
+    assert torch.equal(which(nxt), torch.arange(b) % n)
+    assert torch.allclose(nxt, per_elite[torch.arange(b) % n], atol=1e-5)
+    object.__setattr__(model.cfg, "propagation", "ts1")
+    picks = [which(model.step(obs, act, torch.Generator().manual_seed(s))) for s in range(3)]
+    for p in picks:  # a random elite per row, dealt evenly
+        assert torch.equal(torch.bincount(p, minlength=n), torch.full((n,), b // n))
+    assert not torch.equal(picks[0], picks[1]) or not torch.equal(picks[1], picks[2])
+    assert torch.equal(picks[0], which(model.step(obs, act, torch.Generator().manual_seed(0))))
+    for mode in ("ts1", "tsinf"):  # fewer rows than elites
+        object.__setattr__(model.cfg, "propagation", mode)
+        assert model.step(obs[:1], act[:1]).shape == (1, 2) and model.step(obs[:4], act[:4]).shape == (4, 2)
+    object.__setattr__(model.cfg, "propagation", "mean")
+    torch.testing.assert_close(model.step(obs, act)[0], per_elite.mean(0))
+
+
+def _sin_data(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-3, 3, (n, 1))
+    return x, np.sin(x) + 0.1 * rng.normal(size=x.shape)
+
+
+def test_gp_recovers_sin_with_calibrated_variance_and_sparse_close_to_exact():
+    x, y = _sin_data(150, 0)
+    xt, yt = _sin_data(1000, 1)
+    exact = GPRegressor(GPConfig(), seed=0)
+    stats = exact.fit_xy(x, y)
+    assert stats.val_mse < 0.03
+    mean, var = exact.predict(xt, noise=True)
+    assert ((mean.numpy() - np.sin(xt)) ** 2).mean() < 3e-3
+    inside = (np.abs(mean.numpy() - yt) < 2 * var.sqrt().numpy()).mean()
+    assert 0.92 < inside < 0.98
+    assert abs(float(exact.noise_var[0]) - 0.01) < 0.005
+    sparse = GPRegressor(GPConfig(inducing=15), seed=0)
+    sparse.fit_xy(x, y)
+    s_mean, s_var = sparse.predict(xt, noise=True)
+    assert (s_mean - mean).abs().max() < 0.05
+    assert 0.92 < (np.abs(s_mean.numpy() - yt) < 2 * s_var.sqrt().numpy()).mean() < 0.98
+    assert sparse.X.shape == (15, 1) and sparse.chol is None
+
+
+@pytest.mark.parametrize("inducing", [0, 20])
+def test_gp_exposes_what_moment_matching_needs(inducing):
+    rng = np.random.default_rng(0)  # nearly noise-free data and an irrelevant input: an ill-conditioned K
+    x = rng.normal(size=(60, 3))
+    y2 = np.stack([np.sin(x[:, 0]) + 0.1 * x[:, 1], x[:, 2] ** 2], 1) + 0.01 * rng.normal(size=(60, 2))
+    gp = GPRegressor(GPConfig(inducing=inducing, iters=30, val_fraction=0.0), seed=0)
+    gp.fit_xy(x, y2)
+    n = 20 if inducing else 60
+    assert gp.X.shape == (n, 3) and gp.lengthscales.shape == (2, 3) and gp.beta.shape == (2, n)
+    assert gp.signal_var.shape == gp.noise_var.shape == gp.y_mean.shape == (2,) and gp.iK.shape == (2, n, n)
+    xs = torch.as_tensor(np.concatenate([x[:10], rng.normal(size=(15, 3))]))
+    k = rbf(gp.X, xs, gp.lengthscales, gp.signal_var)  # (O, N, B)
+    mean, var = gp.predict(xs)
+    torch.testing.assert_close(gp.y_mean + torch.einsum("on,onb->bo", gp.beta, k), mean)
+    via_ik = gp.signal_var - torch.einsum("onb,onm,omb->bo", k, gp.iK, k)
+    torch.testing.assert_close(via_ik, var, atol=2e-8, rtol=1e-2)  # var is ~1e-5 of signal_var at the data
+    if not inducing:
+        eye = torch.eye(n, dtype=torch.float64)
+        kxx = rbf(gp.X, gp.X, gp.lengthscales, gp.signal_var) + gp.noise_var[:, None, None] * eye
+        torch.testing.assert_close(gp.chol @ gp.chol.transpose(1, 2), kxx)
+
+
+def test_gp_model_steps_a_dynamical_system_from_dims():
+    model = GPModel((2, 1), GPConfig(iters=50), seed=0)
+    model.fit(toy_data(200, 6, noise=0.001))
+    test = toy_data(200, 7)
+    pred = model.step(t32(test.obs), t32(test.action))
+    assert pred.dtype == torch.float32 and ((pred.numpy() - test.next_obs) ** 2).mean() < 1e-5
+    sampler = GPModel((2, 1), GPConfig(iters=50, step_mode="sample"), seed=0)
+    sampler.fit(toy_data(200, 6, noise=0.001))
+    a = sampler.step(t32(test.obs), t32(test.action), torch.Generator().manual_seed(3))
+    b = sampler.step(t32(test.obs), t32(test.action), torch.Generator().manual_seed(3))
+    assert torch.equal(a, b) and not torch.equal(a, pred) and (a - pred).abs().max() < 0.01
+    with pytest.raises(ValueError, match="no achieved goal"):
+        model.achieved(pred)
+
+
+def _goal_pairs(task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Far and near pairs of goals, so both sparse outcomes occur."""
+    a = rng.normal(size=(600, task.goal_dim)) * 0.2
+    d = a.copy()
+    d[:300] += rng.normal(size=(300, task.goal_dim)) * 0.2
+    d[300:, :3] += rng.normal(scale=task.distance_threshold / 3, size=(300, 3))
+    if task.family == "hand":
+        a[:, 3:] = rng.normal(size=(600, 4))
+        a[:, 3:] /= np.linalg.norm(a[:, 3:], axis=1, keepdims=True)
+        d[:300, 3:] = rng.normal(size=(300, 4))
+        d[300:, 3:] = a[300:, 3:] + rng.normal(scale=0.02, size=(300, 4))
+        d[:, 3:] /= np.linalg.norm(d[:, 3:], axis=1, keepdims=True)
+    return a, d
+
+
+@pytest.mark.parametrize("name", [n for n, t in TASKS.items() if t.goal_dim > 0])
+def test_torch_reward_equals_task_reward(name):
+    task = TASKS[name]
+    a, d = _goal_pairs(task, np.random.default_rng(0))
+    expected = task.reward(a, d)
+    got = R.reward(task, torch.tensor(a), torch.tensor(d)).numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
+    if task.reward_type == "sparse":
+        assert 0.05 < (got == 0).mean() < 0.95  # both outcomes exercised
+    got32 = R.reward(task, t32(a), t32(d)).numpy()  # float32, as planners use it
+    assert np.mean(np.abs(got32 - expected) < 1e-4) > 0.99
+
+
+def test_goal_less_tasks_refuse_goal_rewards():
+    for task in [t for t in TASKS.values() if t.goal_dim == 0][:1]:
+        with pytest.raises(UserError, match="no goals"):
+            R.reward(task, torch.zeros(1, 0), torch.zeros(1, 0))
+
+
+def test_cost_prefers_moving_the_gripper_towards_the_goal():
+    task = TASKS["FetchReach"]
+    model = MujocoModel(task, MujocoModelConfig(nthread=2))
+    env = task.make_env()
+    obs, _ = env.reset(seed=1)
+    grip, goal = obs["achieved_goal"], obs["desired_goal"]
+    far_goal = grip + np.array([0.0, 0.0, 5.0])  # out of reach: no sequence succeeds
+    h = 8
+    seqs = np.zeros((3, h, 4), np.float32)
+    seqs[0, :, :3] = (goal - grip) / np.linalg.norm(goal - grip)  # towards
+    seqs[1, :, :3] = -seqs[0, :, :3]  # away
+    costs = make_cost(model, task, state_of(env), goal, particles=4, shaping="dense")(torch.tensor(seqs))
+    assert costs.shape == (3,) and costs[0] < costs[2] < costs[1]
+    flat = make_cost(model, task, state_of(env), far_goal, shaping="none")(torch.tensor(seqs))
+    torch.testing.assert_close(flat, torch.full((3,), float(h)))  # sparse: -(-1) per step, no signal
+    shaped = make_cost(model, task, state_of(env), far_goal, shaping="dense")(torch.tensor(seqs))
+    assert shaped.min() > h and len(set(shaped.tolist())) == 3
+
+
+def test_cost_spreads_particles_and_averages_them():
+    model = _toy_ensemble("tsinf")
+    with torch.no_grad():  # no aleatoric noise: a row's prediction depends only on its elite
+        model.net.max_logvar.fill_(-40.0)
+        model.net.min_logvar.fill_(-50.0)
+    calls = []
+    step = model.step
+    model.step = lambda o, a, g=None: calls.append(o.shape[0]) or step(o, a, g)  # count rows per step
+    goal = np.array([0.5, 0.5])
+    cost = make_cost(model, TOY, np.zeros(2), goal, particles=6, shaping="none", generator=torch.Generator())
+    seqs = torch.zeros(4, 5, 1)
+    seqs[1] = 1.0
+    c = cost(seqs)
+    assert calls == [24] * 5 and c.shape == (4,)
+    # 6 particles over 3 elites: every sequence sees each elite twice, so equal sequences cost the same
+    torch.testing.assert_close(c[[2, 3]], c[[0, 0]])
+    assert abs(float(c[1] - c[0])) > 1e-3
+    assert CostConfig().particles == 20
+
+
+def test_mlp_on_fetchreach_random_transitions_has_low_one_step_error():
+    task = TASKS["FetchReach"]
+    train = dg.collect_random(task, 20, seed=0)  # 1000 transitions
+    test = dg.collect_random(task, 4, seed=1)
+    model = MLPModel(task, MLPConfig(max_epochs=100), seed=0)
+    stats = model.fit(dg.transitions(model, train))
+    errors = dg.kstep_errors(model, test, horizon=3)
+    lazy = ((test.obs[:, 1:] - test.obs[:, :-1]) ** 2).mean()  # predicting "no change"
+    assert stats.val_mse < 1e-5 and errors.obs_mse[0] < 1e-5 and errors.obs_mse[0] < lazy / 50
+    assert errors.goal_err[0] < 0.003  # metres, one step
+    assert np.all(np.diff(errors.obs_mse) > 0)  # open-loop errors grow with the horizon
+
+
+# bad input ----------------------------------------------------------------------------------------
+def test_registry_names_every_model_and_refuses_unknown_ones():
+    assert set(MODELS) == {"mlp", "ensemble", "gp", "mujoco"}
+    with pytest.raises(UserError, match="valid models: mlp, ensemble, gp, mujoco"):
+        get_model("pets")
+    assert isinstance(make_model("mlp", TOY), MLPModel)
+
+
+@pytest.mark.parametrize("make", [lambda: MLPModel(TOY), lambda: EnsembleModel(TOY), lambda: GPModel(TOY)])
+def test_stepping_before_fit_is_a_clear_error(make):
+    with pytest.raises(NotFittedError, match="not fitted yet"):
+        make().step(torch.zeros(3, 2), torch.zeros(3, 1))
+
+
+@pytest.mark.parametrize("cfg_cls, field", [(MLPConfig, "hidden"), (MLPConfig, "patience"), (EnsembleConfig, "members"),
+                                            (EnsembleConfig, "batch_size"), (GPConfig, "iters"),
+                                            (MujocoModelConfig, "nthread"), (CostConfig, "particles")])
+def test_config_numbers_below_one_are_refused(cfg_cls, field):
+    with pytest.raises(ValueError, match=f"{field} must be >= 1"):
+        cfg_cls(**{field: 0})
+
+
+def test_bad_config_choices_and_shapes_are_refused():
+    with pytest.raises(ValueError, match="elites must be <= members"):
+        EnsembleConfig(members=3, elites=5)
+    with pytest.raises(ValueError, match="propagation must be one of ts1, tsinf, mean"):
+        EnsembleConfig(propagation="ts2")
+    with pytest.raises(ValueError, match="shaping must be one of none, dense"):
+        CostConfig(shaping="sparse")
+    with pytest.raises(ValueError, match="transitions must be obs"):
+        MLPModel(TOY).fit(Transitions(np.zeros((5, 3)), np.zeros((5, 1)), np.zeros((5, 3))))
+    model = MLPModel(TOY, MLPConfig(max_epochs=1))
+    model.fit(toy_data(20, 0))
+    with pytest.raises(ValueError, match=r"step expects obs \(B, 2\) and action \(B, 1\)"):
+        model.step(torch.zeros(3, 2), torch.zeros(3, 2))
+    assert dataclasses.is_dataclass(MLPConfig) and MLPConfig.__dataclass_params__.frozen
+
+
+def test_model_check_cli_writes_the_table_and_refuses_bad_input(tmp_path):
+    out = tmp_path / "check"
+    r = cli("model-check", "--task", "FetchReach", "--model", "mlp", "--episodes", "4", "--test-episodes", "1",
+            "--horizon", "3", "--out", str(out), "--set", "max_epochs=20")
+    assert r.returncode == 0, r.stderr
+    assert "obs MSE" in r.stdout and (out / "kstep.png").stat().st_size > 0
+    rows = (out / "kstep.csv").read_text().splitlines()
+    assert rows[0] == "horizon,obs_mse,goal_err" and len(rows) == 4
+    r = cli("model-check", "--task", "FetchReach", "--model", "pets", "--out", str(tmp_path / "new"))
+    assert r.returncode == 2
+    assert r.stderr.strip() == "error: unknown model 'pets'; valid models: mlp, ensemble, gp, mujoco"
+    # the other refusals, in-process (each is the UserError the CLI prints as one line, exit 2)
+    base = dict(task="FetchReach", model="mlp", episodes=2, test_episodes=1, horizon=3, out=tmp_path / "new", seed=0,
+                settings=[])
+    for change, message in [({"settings": ["hidden=0"]}, "bad mlp setting: hidden must be >= 1"),
+                            ({"settings": ["depth=3"]}, "unknown setting 'depth'"),
+                            ({"horizon": 0}, "--horizon must be >= 1"), ({"horizon": 51}, "--horizon must be <= "),
+                            ({"task": "FetchPoke"}, "unknown task 'FetchPoke'"), ({"out": out}, "already exists")]:
+        with pytest.raises(UserError, match=message):
+            model_check(**{**base, **change})
+    assert not (tmp_path / "new").exists()

@@ -1,0 +1,69 @@
+"""`testbed model-check`: fit a world model on random-action data and report its open-loop errors.
+
+A typer app whose callback is the command, mounted by testbed/cli.py from SUBCOMMANDS, so
+`testbed model-check --task T --model M` needs no change to the CLI. Heavy imports stay inside.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+from testbed.errors import UserError
+
+app = typer.Typer(add_completion=False, rich_markup_mode=None, subcommand_metavar="")
+
+
+@app.callback(invoke_without_command=True)
+def model_check(
+    task: str = typer.Option(..., help="task name, see `testbed tasks`"),
+    model: str = typer.Option("ensemble", help="world model: mlp, ensemble, gp, mujoco"),
+    episodes: int = typer.Option(20, help="random-action episodes to fit on"),
+    test_episodes: int = typer.Option(5, help="held-out random-action episodes to measure on"),
+    horizon: int = typer.Option(10, help="longest open-loop horizon K"),
+    out: Path | None = typer.Option(None, help="folder for kstep.csv and kstep.png (default model_checks/...)"),
+    seed: int = typer.Option(0, help="seed of the data and the model"),
+    settings: list[str] = typer.Option([], "--set", help="model setting field=value (repeatable)"),
+) -> None:
+    """Fit a world model on random-action episodes of a task; print and save its k-step errors."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from testbed.config import build, split_overrides
+    from testbed.tasks import get_task
+    from world_models import diagnostics as dg
+    from world_models.registry import get_model
+
+    t, spec = get_task(task), get_model(model)
+    for name, value in (("--episodes", episodes), ("--test-episodes", test_episodes), ("--horizon", horizon)):
+        if value < 1:
+            raise UserError(f"{name} must be >= 1, got {value}")
+    if horizon > t.horizon:
+        raise UserError(f"--horizon must be <= the task's episode length {t.horizon}, got {horizon}")
+    out = out or Path("model_checks") / f"{t.name.replace(':', '_')}__{model}__{seed}"
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"--out {out} already exists and is not empty; choose another folder")
+    cfg = build(spec.config_cls, split_overrides(settings, {"model": spec.config_cls})["model"], model)
+    console = Console()
+    m = spec.make(t, cfg, seed)
+    states = bool(getattr(m, "uses_state", False))
+    t0 = time.perf_counter()
+    train = dg.collect_random(t, episodes, seed, record_states=states)
+    test = dg.collect_random(t, test_episodes, seed + 10_000, record_states=states)
+    t1 = time.perf_counter()
+    stats = m.fit(dg.transitions(m, train))
+    t2 = time.perf_counter()
+    errors = dg.kstep_errors(m, test, horizon, seed=seed)
+    console.print(f"{t.name} {model}: {train.n_steps} transitions collected in {t1 - t0:.1f} s, fitted in "
+                  f"{t2 - t1:.1f} s ({stats.epochs} epochs, val loss {stats.val_loss:.4g}, one-step val MSE "
+                  f"{stats.val_mse:.4g}); open-loop errors over {errors.starts} starts:")
+    table = Table("k", "obs MSE", "goal error (m)")
+    for k, mse, g in zip(errors.horizon, errors.obs_mse, errors.goal_err):
+        table.add_row(str(int(k)), f"{mse:.4g}", f"{g:.4g}")
+    console.print(table)
+    out.mkdir(parents=True, exist_ok=True)
+    dg.write_csv(errors, out / "kstep.csv")
+    dg.plot(errors, out / "kstep.png", f"{t.name}, {model}: open-loop error on held-out random episodes")
+    console.print(f"wrote {out / 'kstep.csv'} and {out / 'kstep.png'}")

@@ -1,0 +1,85 @@
+"""Pieces the learned models share: input/target arrays from Transitions, splits, activations, errors.
+
+Shapes: N transitions, D observation size, A action size. Learned models see the input
+x = concat(obs, clip(action, -1, 1)) (N, D+A) and predict the delta y = next_obs - obs (N, D).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from testbed.protocols import Transitions
+from testbed.tasks import Task
+
+
+class NotFittedError(ValueError):
+    """A model was stepped or queried before `fit` gave it weights."""
+
+
+def require_fitted(fitted: bool, name: str) -> None:
+    if not fitted:
+        raise NotFittedError(f"{name} is not fitted yet: call fit(transitions) before step/predict")
+
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
+"""Hidden-layer activations by name (silu is PETS' swish)."""
+
+
+def require_choice(cfg: object, name: str, valid: tuple[str, ...] | list[str]) -> None:
+    """Raise ValueError unless cfg.name is one of `valid`."""
+    value = getattr(cfg, name)
+    if value not in valid:
+        raise ValueError(f"{name} must be one of {', '.join(valid)}, not {value!r}")
+
+
+def require_fraction(cfg: object, name: str) -> None:
+    """Raise ValueError unless 0 <= cfg.name < 1."""
+    value = getattr(cfg, name)
+    if not 0.0 <= value < 1.0:
+        raise ValueError(f"{name} must be in [0, 1), not {value}")
+
+
+def transition_arrays(data: Transitions, obs_dim: int, act_dim: int) -> tuple[Tensor, Tensor]:
+    """Checked float32 tensors: inputs x = (obs, clipped action) (N, D+A), targets y = next - obs (N, D)."""
+    obs, action, nxt = (np.asarray(a, np.float64) for a in data)
+    n = obs.shape[0] if obs.ndim == 2 else -1
+    if obs.shape != (n, obs_dim) or nxt.shape != (n, obs_dim) or action.shape != (n, act_dim):
+        raise ValueError(f"transitions must be obs (N, {obs_dim}), action (N, {act_dim}), next_obs (N, {obs_dim}); "
+                         f"got {obs.shape}, {action.shape}, {nxt.shape}")
+    if n < 2:
+        raise ValueError(f"need at least 2 transitions to fit a model, got {n}")
+    if not (np.isfinite(obs).all() and np.isfinite(action).all() and np.isfinite(nxt).all()):
+        raise ValueError("transitions contain NaN or inf")
+    x = np.concatenate([obs, np.clip(action, -1.0, 1.0)], axis=1)
+    return torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(nxt - obs, dtype=torch.float32)
+
+
+def model_inputs(obs: Tensor, action: Tensor, obs_dim: int, act_dim: int, dtype: torch.dtype) -> Tensor:
+    """concat(obs, clip(action, -1, 1)) as `dtype`. (B, D), (B, A) -> (B, D+A)."""
+    if obs.ndim != 2 or obs.shape[1] != obs_dim or action.shape != (obs.shape[0], act_dim):
+        raise ValueError(f"step expects obs (B, {obs_dim}) and action (B, {act_dim}); "
+                         f"got {tuple(obs.shape)} and {tuple(action.shape)}")
+    return torch.cat([obs.to(dtype), action.to(dtype).clamp(-1.0, 1.0)], dim=1)
+
+
+def split(n: int, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A random train/validation split of range(n); validation gets max(1, round(n * val_fraction))
+    points when val_fraction > 0 (never all of them), else it is empty."""
+    perm = rng.permutation(n)
+    n_val = 0 if val_fraction <= 0 else min(n - 1, max(1, int(round(n * val_fraction))))
+    return perm[n_val:], perm[:n_val]
+
+
+def achieved_of(task: Task | None, obs: Tensor) -> Tensor:
+    """The achieved goal inside a (predicted) flat observation, via task.achieved_slice. (..., D) -> (..., G)."""
+    if task is None:
+        raise ValueError("this model was built from dims, not a task: it has no achieved goal")
+    lo, hi = task.achieved_slice
+    return obs[..., lo:hi]
+
+
+def step_grad(*tensors: Tensor) -> bool:
+    """Build an autograd graph through a model step only when an input asks for gradients."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)

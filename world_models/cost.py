@@ -1,0 +1,72 @@
+"""The goal-aware planning cost: a closure over the model, the current observation and the goal.
+
+cost(actions (P, H, A)) -> (P,) = minus the mean over particles of the summed task reward between
+model.achieved(predicted obs after each action) and the goal. Each sequence is repeated
+`particles` times (rows p * particles + k), so B = P * particles rows go through the model; with
+tsinf propagation (row i uses elite i mod n_elites) a sequence's particles are spread over elites.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from testbed.config import require_positive
+from testbed.protocols import TrajectoryCost, WorldModel
+from testbed.tasks import Task
+from world_models import reward as R
+from world_models.rollout import rollout
+
+SHAPINGS = ("none", "dense")
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """How the planning cost scores predicted trajectories."""
+
+    particles: int = 20
+    """model rollouts per action sequence (PETS: 20); deterministic models need 1"""
+    shaping: str = "dense"
+    """none: the task's own reward; dense: on a sparse task, also subtract the goal distance every
+    step (Fetch: the Euclidean distance, Hand: 10 * position + rotation distance), so planners get
+    a signal before any sample reaches the goal; a dense task is unchanged"""
+
+    def __post_init__(self) -> None:
+        require_positive(self, "particles")
+        if self.shaping not in SHAPINGS:
+            raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, not {self.shaping!r}")
+
+
+def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,
+              shaping: str = CostConfig.shaping, generator: torch.Generator | None = None) -> TrajectoryCost:
+    """The cost closure for planning from `obs` (D,) (a simulator state for the mujoco model)
+    towards `goal` (G,); see the module docstring and CostConfig for particles and shaping.
+
+    A model whose `deterministic` attribute is true (mlp, mujoco, gp with step_mode mean, ensemble
+    with propagation mean) gives identical particles, so it is rolled out once per sequence."""
+    cfg = CostConfig(particles, shaping)  # validates
+    R.require_goals(task)
+    n_part = 1 if getattr(model, "deterministic", False) else cfg.particles
+    dtype = getattr(model, "dtype", torch.float32)
+    obs_t = torch.as_tensor(np.asarray(obs), dtype=dtype).reshape(-1)
+    goal_t = torch.as_tensor(np.asarray(goal), dtype=dtype).reshape(-1)
+    if goal_t.shape[0] != task.goal_dim:
+        raise ValueError(f"goal must have {task.goal_dim} entries for {task.name}, got {goal_t.shape[0]}")
+    dense = cfg.shaping == "dense" and task.reward_type == "sparse"
+
+    @torch.no_grad()
+    def cost(actions: Tensor) -> Tensor:
+        p = actions.shape[0]
+        acts = actions.to(dtype).repeat_interleave(n_part, dim=0)  # (P * particles, H, A)
+        traj = rollout(model, obs_t.expand(acts.shape[0], -1), acts, generator)
+        ach = model.achieved(traj[:, 1:])  # (B, H, G)
+        r = R.reward(task, ach, goal_t)
+        if dense:
+            r = r - R.goal_distance(task, ach, goal_t)
+        return -r.sum(1).view(p, n_part).mean(1).to(torch.float32)
+
+    return cost

@@ -1,0 +1,314 @@
+"""PETS' probabilistic ensemble (Chua et al. 2018): E Gaussian MLPs evaluated in one batched forward.
+
+Each member outputs mean and log-variance of the standardised delta; the log-variance is softly
+bounded by learned max/min bounds (penalised so they stay tight). Members train on bootstrap
+resamples of the training split with Gaussian NLL; each keeps its own best-validation weights, and
+the `elites` best members by validation MSE are used for prediction. Propagation of particles:
+  ts1    every step, the rows are shuffled and dealt evenly over the elites (a random elite per
+         particle per step, counts balanced, as mbrl-lib's TS1), then one sample each;
+  tsinf  row i always uses elite i mod n_elites, then one sample each;
+  mean   the mean over elites of their means, no sampling.
+Shapes: E members, n elites, B batch, D observation, A action, X = D + A inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from testbed.config import require_positive
+from testbed.protocols import FitStats, Transitions
+from testbed.tasks import Task
+from world_models.common import (
+    achieved_of,
+    model_inputs,
+    require_choice,
+    require_fitted,
+    require_fraction,
+    split,
+    step_grad,
+    transition_arrays,
+)
+from world_models.normalize import Standardizer
+
+PROPAGATIONS = ("ts1", "tsinf", "mean")
+_ACT = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
+_ACT_INPLACE = {"silu": lambda x: F.silu(x, inplace=True), "relu": torch.relu_, "tanh": torch.tanh_}
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """Hyper-parameters of the probabilistic ensemble; defaults follow PETS (swish, Adam 1e-3, 5 elites)."""
+
+    members: int = 7
+    """ensemble members E, trained together in one batched forward"""
+    elites: int = 5
+    """members used for prediction: the best by validation MSE, 1..members"""
+    hidden: int = 200
+    """units per hidden layer"""
+    layers: int = 3
+    """hidden layers"""
+    activation: str = "silu"
+    """hidden activation: silu (swish), relu or tanh"""
+    propagation: str = "ts1"
+    """how particles use the elites: ts1, tsinf or mean (see the module docstring)"""
+    lr: float = 1e-3
+    """Adam learning rate"""
+    weight_decay: float = 5e-5
+    """L2 penalty on the weights, added to the loss (PETS uses 2.5e-5..1e-4 per layer)"""
+    logvar_penalty: float = 0.01
+    """weight of (sum max_logvar - sum min_logvar) in the loss, keeping the soft bounds tight"""
+    batch_size: int = 256
+    """transitions per member per gradient step"""
+    max_epochs: int = 200
+    """upper bound on passes over the training split per fit"""
+    patience: int = 10
+    """stop after this many epochs in which no member improved its validation MSE by 1%"""
+    val_fraction: float = 0.1
+    """share of the transitions held out for validation, elites and early stopping, in [0, 1)"""
+    bootstrap: bool = True
+    """each member trains on its own resample (with replacement) of the training split"""
+    min_std: float = 1e-4
+    """floor of the per-feature std used to standardise inputs and deltas"""
+    warm_start: bool = True
+    """a later fit continues from the current weights (normalisers are refitted); else it restarts"""
+
+    def __post_init__(self) -> None:
+        require_positive(self, "members", "elites", "hidden", "layers", "batch_size", "max_epochs", "patience")
+        if self.elites > self.members:
+            raise ValueError(f"elites must be <= members ({self.members}), not {self.elites}")
+        require_choice(self, "activation", list(_ACT))
+        require_choice(self, "propagation", PROPAGATIONS)
+        require_fraction(self, "val_fraction")
+        if self.lr <= 0 or self.min_std <= 0 or self.weight_decay < 0 or self.logvar_penalty < 0:
+            raise ValueError("lr and min_std must be > 0; weight_decay and logvar_penalty >= 0")
+
+
+class EnsembleNet(nn.Module):
+    """E MLPs as batched matmuls. Weights w[i] (E, in, out), biases b[i] (E, 1, out).
+
+    forward(x (E, N, X)) -> mean (E, N, D), logvar (E, N, D), logvar softly inside [min, max].
+    """
+
+    def __init__(self, members: int, inp: int, out: int, cfg: EnsembleConfig, generator: torch.Generator) -> None:
+        super().__init__()
+        sizes = [inp] + [cfg.hidden] * cfg.layers + [2 * out]
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for i, o in zip(sizes[:-1], sizes[1:]):
+            w = torch.empty(members, i, o)
+            nn.init.trunc_normal_(w, std=1.0 / (2.0 * math.sqrt(i)), a=-1.0 / math.sqrt(i),
+                                  b=1.0 / math.sqrt(i), generator=generator)
+            self.w.append(nn.Parameter(w))
+            self.b.append(nn.Parameter(torch.zeros(members, 1, o)))
+        self.max_logvar = nn.Parameter(torch.full((1, 1, out), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((1, 1, out), -10.0))
+        self.act = _ACT[cfg.activation]
+        self.act_ = _ACT_INPLACE[cfg.activation]
+        self.out = out
+
+    def forward(self, x: Tensor, members: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """x (E, N, X) for all members, or (n, N, X) for the members indexed by `members` (n,)."""
+        ws = [w if members is None else w[members] for w in self.w]
+        bs = [b if members is None else b[members] for b in self.b]
+        return self.forward_with(ws, bs, x)
+
+    def forward_with(self, ws: list[Tensor], bs: list[Tensor], x: Tensor) -> tuple[Tensor, Tensor]:
+        act = self.act if torch.is_grad_enabled() else self.act_  # in place when no graph is built
+        for w, b in zip(ws[:-1], bs[:-1]):
+            x = act(torch.baddbmm(b, x, w))
+        y = torch.baddbmm(bs[-1], x, ws[-1])
+        mean, raw = y[..., :self.out], y[..., self.out:]
+        logvar = self.max_logvar - F.softplus(self.max_logvar - raw)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, logvar
+
+
+class EnsembleModel:
+    """PETS probabilistic ensemble over a task's flat observation; see the module docstring."""
+
+    dtype = torch.float32
+
+    def __init__(self, task: Task, cfg: EnsembleConfig | None = None, seed: int = 0) -> None:
+        self.task, self.cfg = task, cfg or EnsembleConfig()
+        self.obs_dim, self.act_dim = task.obs_dim, task.act_dim
+        self.rng = np.random.default_rng([seed, 37])
+        self.generator = torch.Generator().manual_seed(seed)
+        self._new_net()
+        self.x_norm = Standardizer.identity(self.obs_dim + self.act_dim)
+        self.y_norm = Standardizer.identity(self.obs_dim)
+        self.elite_idx = torch.arange(self.cfg.elites)
+        self.fitted = False
+        self._elite_params: tuple[list[Tensor], list[Tensor]] | None = None
+
+    def _new_net(self) -> None:
+        self.net = EnsembleNet(self.cfg.members, self.obs_dim + self.act_dim, self.obs_dim, self.cfg, self.generator)
+
+    @property
+    def deterministic(self) -> bool:
+        """True with propagation "mean" (no sampling)."""
+        return self.cfg.propagation == "mean"
+
+    @property
+    def n_elites(self) -> int:
+        return int(self.elite_idx.numel())
+
+    # fitting ------------------------------------------------------------------------------------
+    def _loss(self, x: Tensor, y: Tensor) -> Tensor:
+        """Gaussian NLL summed over members (mean over rows and dims) + bound and weight penalties.
+        x (E, N, X), y (E, N, D)."""
+        mean, logvar = self.net(x)
+        nll = ((mean - y).square() * torch.exp(-logvar) + logvar).mean((1, 2)).sum()
+        bounds = self.cfg.logvar_penalty * (self.net.max_logvar.sum() - self.net.min_logvar.sum())
+        decay = self.cfg.weight_decay * sum(w.square().sum() for w in self.net.w)
+        return nll + bounds + decay
+
+    def fit(self, data: Transitions) -> FitStats:
+        """Train every member on N transitions; pick the elites by validation MSE."""
+        cfg, e = self.cfg, self.cfg.members
+        x, y = transition_arrays(data, self.obs_dim, self.act_dim)
+        tr, va = split(len(x), cfg.val_fraction, self.rng)
+        if self.fitted and not cfg.warm_start:
+            self._new_net()
+        self.x_norm = Standardizer.fit(x[tr], cfg.min_std)
+        self.y_norm = Standardizer.fit(y[tr], cfg.min_std)
+        xn, yn = self.x_norm(x), self.y_norm(y)
+        n_tr = len(tr)
+        members_idx = (torch.as_tensor(self.rng.integers(0, n_tr, (e, n_tr))) if cfg.bootstrap
+                       else torch.arange(n_tr).expand(e, n_tr))
+        x_tr, y_tr = xn[tr], yn[tr]
+        x_va, y_va = (xn[va], yn[va]) if len(va) else (x_tr, y_tr)
+        opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        best = torch.full((e,), float("inf"))
+        best_state = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        bad, epochs, train_loss = 0, 0, 0.0
+        for epochs in range(1, cfg.max_epochs + 1):  # noqa: B007 - the count is reported
+            order = torch.argsort(torch.rand(e, n_tr, generator=self.generator), dim=1)
+            rows = torch.gather(members_idx, 1, order)  # (E, n_tr): each member's own shuffled resample
+            total, count = 0.0, 0
+            for i in range(0, n_tr, cfg.batch_size):
+                idx = rows[:, i:i + cfg.batch_size]
+                loss = self._loss(x_tr[idx], y_tr[idx])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += loss.item() * idx.shape[1]
+                count += idx.shape[1]
+            train_loss = total / count / e
+            val = self._val_mse(x_va, y_va)
+            improved = val < best * 0.99
+            if improved.any():
+                best = torch.where(improved, val, best)
+                state = self.net.state_dict()
+                for k in ("w", "b"):
+                    for j in range(len(self.net.w)):
+                        key = f"{k}.{j}"
+                        best_state[key][improved] = state[key].detach()[improved]
+                for key in ("max_logvar", "min_logvar"):
+                    best_state[key] = state[key].detach().clone()
+                bad = 0
+            else:
+                bad += 1
+                if bad >= cfg.patience:
+                    break
+        self.net.load_state_dict(best_state)
+        best = self._val_mse(x_va, y_va)
+        self.elite_idx = torch.argsort(best)[:cfg.elites]
+        self._elite_params = None
+        self.fitted = True
+        with torch.no_grad():
+            x_raw = x[va] if len(va) else x[tr]
+            pred, _ = self._forward_elites(x_raw.expand(self.n_elites, -1, -1), grad=False)
+            val_mse = float((pred.mean(0) - (y[va] if len(va) else y[tr])).square().mean())
+        return FitStats(epochs, train_loss, float(best[self.elite_idx].mean()), val_mse)
+
+    @torch.no_grad()
+    def _val_mse(self, x: Tensor, y: Tensor) -> Tensor:
+        """Per-member MSE of the mean in standardised units, (E,)."""
+        mean, _ = self.net(x.expand(self.cfg.members, -1, -1))
+        return (mean - y).square().mean((1, 2))
+
+    # prediction ---------------------------------------------------------------------------------
+    def _elites(self) -> tuple[list[Tensor], list[Tensor]]:
+        """The elites' weights gathered once into contiguous (n, in, out) tensors, with the input
+        standardisation folded into the first layer and the delta's de-standardisation into the mean
+        columns of the last: the no-grad forward then maps raw (obs, action) to the delta in obs units."""
+        if self._elite_params is None:
+            idx, d = self.elite_idx, self.obs_dim
+            ws = [w.detach()[idx].clone() for w in self.net.w]
+            bs = [b.detach()[idx].clone() for b in self.net.b]
+            mu, sd = self.x_norm.mean, self.x_norm.std
+            bs[0] = bs[0] - ((mu / sd) @ ws[0])[:, None, :]  # x_n @ W + b = x @ (W / sd) + (b - mu / sd @ W)
+            ws[0] = ws[0] / sd[:, None]
+            ws[-1][..., :d] *= self.y_norm.std
+            bs[-1][..., :d] = bs[-1][..., :d] * self.y_norm.std + self.y_norm.mean
+            self._elite_params = ([w.contiguous() for w in ws], [b.contiguous() for b in bs])
+        return self._elite_params
+
+    def _forward_elites(self, x: Tensor, grad: bool) -> tuple[Tensor, Tensor]:
+        """x (n, N, X) raw inputs -> the elites' delta mean and log std, (n, N, D), in obs units."""
+        log_sd = self.y_norm.std.log()
+        if grad:
+            mean, logvar = self.net(self.x_norm(x), self.elite_idx)
+            return self.y_norm.inverse(mean), 0.5 * logvar + log_sd
+        ws, bs = self._elites()
+        mean, logvar = self.net.forward_with(ws, bs, x)
+        return mean, logvar.mul_(0.5).add_(log_sd)
+
+    def predict(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """Every elite's Gaussian over the delta, in observation units: (B, D), (B, A) ->
+        mean (n, B, D), var (n, B, D). Total predictive variance: var.mean(0) + mean.var(0)."""
+        require_fitted(self.fitted, "EnsembleModel")
+        x = model_inputs(obs, action, self.obs_dim, self.act_dim, self.dtype)
+        grad = step_grad(obs, action)
+        with torch.set_grad_enabled(grad):
+            mean, log_std = self._forward_elites(x.expand(self.n_elites, -1, -1), grad)
+            return mean, torch.exp(2.0 * log_std)
+
+    def step(self, obs: Tensor, action: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """(B, D), (B, A) in [-1, 1] (clipped) -> next obs (B, D), propagated as cfg.propagation says;
+        samples are drawn from `generator` (the model's own seeded one when None)."""
+        require_fitted(self.fitted, "EnsembleModel")
+        gen = generator if generator is not None else self.generator
+        x = model_inputs(obs, action, self.obs_dim, self.act_dim, self.dtype)
+        b, n, mode = x.shape[0], self.n_elites, self.cfg.propagation
+        grad = step_grad(obs, action)
+        with torch.set_grad_enabled(grad):
+            if mode == "mean":
+                mean, _ = self._forward_elites(x.expand(n, -1, -1), grad)
+                return obs.to(self.dtype) + mean.mean(0)
+            m = -(-b // n)  # rows per elite, after padding B up to a multiple of n
+            xp = x[torch.arange(m * n) % b] if m * n != b else x  # padded rows repeat real ones
+            perm = torch.randperm(m * n, generator=gen) if mode == "ts1" else None
+            if perm is not None:
+                xp = xp[perm]
+            # row i of xp goes to elite i mod n: (m*n, X) -> (m, n, X) -> (n, m, X)
+            mean, log_std = self._forward_elites(xp.view(m, n, -1).transpose(0, 1), grad)
+            noise = torch.randn(mean.shape, generator=gen, dtype=mean.dtype)
+            y = torch.addcmul(mean, noise, log_std.exp()).transpose(0, 1).reshape(m * n, -1)
+            if perm is not None:
+                y = torch.empty_like(y).index_copy_(0, perm, y)
+            return obs.to(self.dtype) + y[:b]
+
+    def achieved(self, obs: Tensor) -> Tensor:
+        """(..., D) -> (..., G), via task.achieved_slice."""
+        return achieved_of(self.task, obs)
+
+    # checkpoints --------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {"net": self.net.state_dict(), "x_norm": self.x_norm.state_dict(), "y_norm": self.y_norm.state_dict(),
+                "elite_idx": self.elite_idx.clone(), "fitted": self.fitted}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.net.load_state_dict(state["net"])
+        self.x_norm = Standardizer.from_state_dict(state["x_norm"])
+        self.y_norm = Standardizer.from_state_dict(state["y_norm"])
+        self.elite_idx = torch.as_tensor(state["elite_idx"])
+        self.fitted = bool(state["fitted"])
+        self._elite_params = None
