@@ -4,12 +4,14 @@
   Fetch: mocap <- the gripper body's current pose + (0.05 * action[:3], quat [1, 0, 1, 0]); the
          gripper's position actuators (PickAndPlace) get ctrl = finger qpos + action[3]; n_substeps
          mj_step; then, where the gripper is blocked (Reach, Push, Slide), the finger joints are set
-         to 0 and mj_forward runs, as MujocoFetchEnv._step_callback does.
+         to 0, as MujocoFetchEnv._step_callback does (its mj_forward changes nothing the integration
+         state holds, so it is skipped; mj_kinematics recomputes the pose at the next step).
   Hand:  ctrl = clip(centre + action * half range) of actuator_ctrlrange; n_substeps mj_step.
 Each sample is mj_setState / apply / mj_step / mj_getState on a per-thread scratch MjData; MuJoCo
-releases the GIL inside mj_step, so `nthread` Python threads step in parallel. (mujoco.rollout
-cannot be chained exactly here: its output state lacks qacc_warmstart, and the Fetch mocap target
-depends on the pose at every env step.)
+releases the GIL inside mj_step, so `nthread` Python threads step in parallel, as fast as
+mujoco.rollout on the same work (bench/model_speed.py). mujoco.rollout would need one call per env
+step anyway (the Fetch mocap target depends on the pose at every step), and its output state lacks
+qacc_warmstart, so chained calls would not replay the env bit for bit.
 
 Exact for Reach/Push/Slide and the Hand tasks. PickAndPlace (gripper not blocked) has no
 mj_forward after its step, so the env reads the gripper pose (for the next mocap target and for its

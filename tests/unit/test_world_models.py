@@ -321,13 +321,11 @@ def test_model_check_cli_writes_the_table_and_refuses_bad_input(tmp_path):
     assert "obs MSE" in r.stdout and (out / "kstep.png").stat().st_size > 0
     rows = (out / "kstep.csv").read_text().splitlines()
     assert rows[0] == "horizon,obs_mse,goal_err" and len(rows) == 4
-    r = cli("model-check", "--task", "FetchReach", "--model", "pets", "--out", str(tmp_path / "new"))
-    assert r.returncode == 2
-    assert r.stderr.strip() == "error: unknown model 'pets'; valid models: mlp, ensemble, gp, mujoco"
-    # the other refusals, in-process (each is the UserError the CLI prints as one line, exit 2)
+    # the refusals, in-process (each is a UserError, which the CLI prints as one line with exit code 2)
     base = dict(task="FetchReach", model="mlp", episodes=2, test_episodes=1, horizon=3, out=tmp_path / "new", seed=0,
                 settings=[])
-    for change, message in [({"settings": ["hidden=0"]}, "bad mlp setting: hidden must be >= 1"),
+    for change, message in [({"model": "pets"}, "unknown model 'pets'; valid models: mlp, ensemble, gp, mujoco"),
+                            ({"settings": ["hidden=0"]}, "bad mlp setting: hidden must be >= 1"),
                             ({"settings": ["depth=3"]}, "unknown setting 'depth'"),
                             ({"horizon": 0}, "--horizon must be >= 1"), ({"horizon": 51}, "--horizon must be <= "),
                             ({"task": "FetchPoke"}, "unknown task 'FetchPoke'"), ({"out": out}, "already exists")]:
