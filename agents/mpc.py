@@ -92,7 +92,7 @@ class MPCAgent:
         self.model_cfg = build(spec.config_cls, split_overrides(_settings(cfg.model_settings),
                                                                 {"m": spec.config_cls})["m"], f"model {model}")
         self.model = spec.make(task, self.model_cfg, seed)
-        self.on_states = model == "mujoco"
+        self.on_states = bool(getattr(self.model, "uses_state", False))  # plans on MuJoCo states
         if cfg.planner == CASADI and model != "mlp":
             raise UserError(f"planner casadi needs the mlp model written as a casadi expression, not {model!r}")
         planner_cls = PLANNERS[cfg.planner][0]
