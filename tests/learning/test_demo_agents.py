@@ -32,9 +32,11 @@ def _run(agent: str, root: Path, epochs: int, *overrides: str) -> list[dict]:
 
 def test_her_bc_learns_pick_and_place_faster_than_ddpg_her(pnp_demos):
     # 4,000 env steps each, same seed: far too few for ddpg_her, enough for the demos to show
-    with_demos = max(r["test_success_rate"] for r in _run("her_bc", pnp_demos, 4))
-    alone = max(r["test_success_rate"] for r in _run("ddpg_her", pnp_demos, 4))
-    assert with_demos >= 0.5 and with_demos >= alone + 0.3, (with_demos, alone)
+    # (bench/demos_pickandplace.py, seed 0: her_bc 0.1 0.6 0.3 0.2, ddpg_her 0.0 0.2 0.0 0.1)
+    with_demos = [r["test_success_rate"] for r in _run("her_bc", pnp_demos, 4)]
+    alone = [r["test_success_rate"] for r in _run("ddpg_her", pnp_demos, 4)]
+    assert max(with_demos) >= 0.5, (with_demos, alone)
+    assert np.mean(with_demos) >= np.mean(alone) + 0.15, (with_demos, alone)  # more success per env step
 
 
 def test_ddpgfd_pretrains_on_demos_and_keeps_sampling_them(pnp_demos):
