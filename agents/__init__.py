@@ -3,9 +3,12 @@
 from dataclasses import dataclass
 
 from agents.bc import BCAgent, BCConfig
+from agents.dapg import DAPGAgent, DAPGConfig
 from agents.ddpgfd import DDPGfDAgent, DDPGfDConfig
 from agents.her_bc import HerBCAgent, HerBCConfig
+from agents.mpc import MPCAgent, MPCConfig, OracleMPCConfig
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.pilco import PILCO_SPEC
 from agents.ppo import PPOAgent, PPOConfig
 from testbed.registry import AgentSpec, register_agent
 
@@ -16,6 +19,14 @@ class PlainReplayConfig(OffPolicyConfig):
 
     her: str = "none"
     """relabelling strategy: future, final, episode, none"""
+
+
+def _mpc(model: str):
+    return lambda task, cfg, seed: MPCAgent(task, cfg, model, seed)
+
+
+def _has_goals(task) -> bool:
+    return task.goal_dim > 0
 
 
 def _offpolicy(rule: str):
@@ -35,5 +46,14 @@ for _spec in [
               HerBCConfig, lambda task, cfg, seed: HerBCAgent(task, cfg, seed)),
     AgentSpec("ddpgfd", "rl+demos", "DDPGfD: prioritised replay keeping demos, n-step loss, L2, demo pretraining",
               DDPGfDConfig, lambda task, cfg, seed: DDPGfDAgent(task, cfg, seed)),
+    AgentSpec("mpc_mlp", "model-based", "MPC (CEM) on a deterministic MLP dynamics model, refitted every epoch",
+              MPCConfig, _mpc("mlp"), supports=_has_goals),
+    AgentSpec("mpc_ensemble", "model-based", "PETS: MPC (CEM) on a probabilistic ensemble with trajectory sampling",
+              MPCConfig, _mpc("ensemble"), supports=_has_goals),
+    AgentSpec("mpc_oracle", "model-based", "MPC (CEM) on the MuJoCo simulator itself: the upper bound of planning",
+              OracleMPCConfig, _mpc("mujoco"), supports=_has_goals, needs_states=True),
 ]:
     register_agent(_spec)
+register_agent(PILCO_SPEC)
+register_agent(AgentSpec("dapg", "rl+demos", "DAPG: BC pretraining, then NPG with demo-augmented gradients (--demos)",
+                         DAPGConfig, lambda task, cfg, seed: DAPGAgent(task, cfg, seed), supports=_has_goals))

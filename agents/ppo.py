@@ -6,9 +6,9 @@ An epoch has n_cycles x (rollouts_per_cycle rollouts of every env + update_epoch
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -20,7 +20,7 @@ from testbed.config import require_positive
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
-from testbed.types import Budget, EpochStats, Obs
+from testbed.types import Budget, Episodes, EpochStats, Obs
 
 
 @dataclass(frozen=True)
@@ -68,10 +68,20 @@ class PPOConfig:
             raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
 
 
+class NetShape(Protocol):
+    """What ActorCritic reads from a config (PPOConfig, DAPGConfig)."""
+
+    hidden: int
+    layers: int
+    init_log_std: float
+    activation: str
+    squash: bool
+
+
 class ActorCritic(nn.Module):
     """Gaussian policy with a learned state-independent log std, and a value head. x (B, X)."""
 
-    def __init__(self, inp: int, act_dim: int, cfg: PPOConfig) -> None:
+    def __init__(self, inp: int, act_dim: int, cfg: NetShape) -> None:
         super().__init__()
         hidden = (cfg.hidden,) * cfg.layers
         self.pi = mlp(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
@@ -85,6 +95,52 @@ class ActorCritic(nn.Module):
 
     def value(self, x: torch.Tensor) -> torch.Tensor:
         return self.v(x).squeeze(-1)
+
+
+class OnPolicyBatch(NamedTuple):
+    """Rollouts of a Gaussian policy: inputs x (N, T+1, X) (the last bootstraps), the raw sampled actions
+    a (N, T, A) (before the collector's clip to [-1, 1]), rewards r (N, T), and the episodes themselves."""
+
+    x: torch.Tensor
+    a: torch.Tensor
+    r: torch.Tensor
+    episodes: list[Episodes]
+
+
+def sample_rollouts(collector: Collector, net: ActorCritic, inputs: Callable[[Obs], torch.Tensor],
+                    gen: torch.Generator, n_rollouts: int) -> OnPolicyBatch:
+    """n_rollouts rollouts of every env, sampling a ~ N(mean, std) of net.dist(inputs(obs))."""
+    xs, raw, eps = [], [], []
+    for _ in range(n_rollouts):
+        x_ep, a_ep = [], []
+
+        def policy(o: Obs, x_ep: list = x_ep, a_ep: list = a_ep) -> np.ndarray:
+            x = inputs(o)
+            with torch.no_grad():
+                d = net.dist(x)
+                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
+            x_ep.append(x)
+            a_ep.append(a)
+            return a.numpy()
+
+        ep = collector.rollout(policy)
+        x_ep.append(inputs({"observation": ep.obs[:, -1], "desired_goal": ep.desired[:, -1]}))
+        xs.append(torch.stack(x_ep, 1))  # (B, T+1, X)
+        raw.append(torch.stack(a_ep, 1))  # (B, T, A)
+        eps.append(ep)
+    r = torch.from_numpy(np.concatenate([e.rewards for e in eps]))
+    return OnPolicyBatch(torch.cat(xs), torch.cat(raw), r, eps)
+
+
+def gae(r: torch.Tensor, v: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+    """GAE advantages (N, T) of episodes truncated at T (no terminals): r (N, T), v (N, T+1), V(s_T) bootstraps."""
+    adv = torch.zeros_like(r)
+    running = torch.zeros(r.shape[0])
+    for t in reversed(range(r.shape[1])):
+        delta = r[:, t] + gamma * v[:, t + 1] - v[:, t]
+        running = delta + gamma * lam * running
+        adv[:, t] = running
+    return adv
 
 
 class PPOAgent:
@@ -113,37 +169,11 @@ class PPOAgent:
 
     def _collect(self, collector: Collector) -> tuple[dict[str, torch.Tensor], list[Any]]:
         """Rollouts with the inputs and raw actions the policy used. Tensors are (N, ...) flattened."""
-        xs, raw, eps = [], [], []
-        for _ in range(self.cfg.rollouts_per_cycle):
-            x_ep, a_ep = [], []
-
-            def policy(o: Obs, x_ep: list = x_ep, a_ep: list = a_ep) -> np.ndarray:
-                x = self._inputs(o)
-                with torch.no_grad():
-                    d = self.net.dist(x)
-                    a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)
-                x_ep.append(x)
-                a_ep.append(a)
-                return a.numpy()
-
-            ep = collector.rollout(policy)
-            last = {"observation": ep.obs[:, -1], "desired_goal": ep.desired[:, -1]}
-            x_ep.append(self._inputs(last))
-            xs.append(torch.stack(x_ep, 1))  # (B, T+1, X)
-            raw.append(torch.stack(a_ep, 1))  # (B, T, A)
-            eps.append(ep)
-        x = torch.cat(xs)
-        a = torch.cat(raw)
-        r = torch.from_numpy(np.concatenate([e.rewards for e in eps]))
+        x, a, r, eps = sample_rollouts(collector, self.net, self._inputs, self.gen, self.cfg.rollouts_per_cycle)
         with torch.no_grad():
             v = self.net.value(x)  # (N, T+1)
             logp = self.net.dist(x[:, :-1]).log_prob(a).sum(-1)
-        adv = torch.zeros_like(r)
-        gae = torch.zeros(r.shape[0])
-        for t in reversed(range(r.shape[1])):  # no terminals: every episode is truncated at T
-            delta = r[:, t] + self.cfg.gamma * v[:, t + 1] - v[:, t]
-            gae = delta + self.cfg.gamma * self.cfg.gae_lambda * gae
-            adv[:, t] = gae
+        adv = gae(r, v, self.cfg.gamma, self.cfg.gae_lambda)
         ret = adv + v[:, :-1]
         flat = {"x": x[:, :-1].reshape(-1, x.shape[-1]), "a": a.reshape(-1, a.shape[-1]),
                 "logp": logp.reshape(-1), "adv": adv.reshape(-1), "ret": ret.reshape(-1)}

@@ -1,7 +1,9 @@
 """The task registry: env ids, horizons, goal layout and the batched reward of every seed task.
 
 `Task.reward(achieved, desired)` equals `env.unwrapped.compute_reward` (tests/unit/test_tasks.py
-proves it for every task); HER relabelling, planner costs and demo rewards all call it.
+proves it for every goal task); HER relabelling, planner costs and demo rewards all call it.
+dm-control tasks (family "dmc", names `dmc:<domain>-<task>`, testbed/dmc.py) have no goals
+(goal_dim 0): their dense reward in [0, 1] comes from the env, and `Task.reward` refuses them.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ class Task:
 
     name: str
     env_id: str
-    family: str  # "fetch" or "hand"
+    family: str  # "fetch", "hand" or "dmc"
     reward_type: str  # "sparse" or "dense"
     horizon: int
     obs_dim: int
@@ -69,6 +71,7 @@ class Task:
 
     def success(self, achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
         """1.0 where the goal is reached. (..., goal_dim) x (..., goal_dim) -> (...) float32."""
+        self._require_goals()
         if self.family == "hand":
             d_pos, d_rot = hand_distances(achieved, desired)
             ok = (d_pos < self.distance_threshold) & (d_rot < self.rotation_threshold)
@@ -78,6 +81,7 @@ class Task:
 
     def reward(self, achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
         """The env's reward for a batch. (B, goal_dim) x (B, goal_dim) -> (B,) float32."""
+        self._require_goals()
         achieved = np.asarray(achieved, dtype=np.float64)
         desired = np.asarray(desired, dtype=np.float64)
         if self.reward_type == "sparse":
@@ -87,9 +91,16 @@ class Task:
             return (-(10.0 * d_pos + d_rot)).astype(np.float32)
         return (-fetch_distance(achieved, desired)).astype(np.float32)
 
+    def _require_goals(self) -> None:
+        if self.goal_dim == 0:
+            raise UserError(f"task {self.name!r} has no goals: its reward comes from the env, "
+                            "so it cannot be computed (or relabelled) from goals")
+
     @property
     def reward_range(self) -> tuple[float, float]:
-        """Bounds of one step's reward, used to clip TD targets: sparse in [-1, 0], dense <= 0."""
+        """Bounds of one step's reward, used to clip TD targets: sparse in [-1, 0], dense <= 0, dmc in [0, 1]."""
+        if self.family == "dmc":
+            return (0.0, 1.0)
         return (-1.0, 0.0) if self.reward_type == "sparse" else (-np.inf, 0.0)
 
     def make_env(self, render_mode: str | None = None):
@@ -107,6 +118,9 @@ def make_gym_env(env_id: str, render_mode: str | None = None):
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
+    from testbed import dmc
+
+    dmc.register()
     return gym.make(env_id, render_mode=render_mode)
 
 
@@ -147,6 +161,16 @@ def _hand(name: str) -> list[Task]:
     ]
 
 
+def _dmc(domain: str, task: str, obs_dim: int, act_dim: int, reward_type: str) -> Task:
+    """A dm-control suite task; horizon and control step as testbed/dmc.py registers them."""
+    from testbed.dmc import DMC_ENVS
+
+    env_id = f"testbed/dmc-{domain}-{task}-v0"
+    return Task(name=f"dmc:{domain}-{task}", env_id=env_id, family="dmc", reward_type=reward_type,
+                horizon=DMC_ENVS[env_id][2], obs_dim=obs_dim, goal_dim=0, act_dim=act_dim,
+                achieved_slice=(0, 0), distance_threshold=0.0)
+
+
 TASKS: dict[str, Task] = {
     t.name: t
     for t in [
@@ -156,6 +180,13 @@ TASKS: dict[str, Task] = {
         *_fetch("FetchPickAndPlace", "FetchPickAndPlace", 25),
         *_hand("HandManipulateBlock"),
         *_hand("HandManipulateEgg"),
+        # 0.1 s control (10 physics steps per action); cart-pole episodes 40 steps = 4 s (PILCO's
+        # trials: 2.5-4 s; dm-control's 1 m pole takes about 2 s to swing up, so 4 s leave 2 s of
+        # holding it before the final-step success check); pendulum 50 steps = 5 s. Rewards are dm-control's, in [0, 1]:
+        # smooth for cart-pole, 0/1 for pendulum. See testbed/dmc.py for the success criteria.
+        _dmc("cartpole", "swingup", 5, 1, "dense"),
+        _dmc("cartpole", "balance", 5, 1, "dense"),
+        _dmc("pendulum", "swingup", 3, 1, "sparse"),
     ]
 }
 

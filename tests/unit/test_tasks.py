@@ -31,6 +31,8 @@ def _goal_batch(task, n_resets=6, n_steps=10):
 @pytest.mark.parametrize("name", list(TASKS))
 def test_reward_equals_compute_reward(name):
     task = TASKS[name]
+    if task.family == "dmc":
+        pytest.skip("dm-control tasks have no goals: the env gives the reward (tests/unit/test_dmc.py)")
     env, a, d = _goal_batch(task)
     expected = env.compute_reward(a, d, None)
     got = task.reward(a, d)
@@ -49,6 +51,6 @@ def test_achieved_slice_locates_goal_in_observation(name):
 
 
 def test_twelve_tasks_and_unknown_name():
-    assert len(TASKS) == 12
+    assert len([t for t in TASKS.values() if t.family != "dmc"]) == 12
     with pytest.raises(UserError, match="valid tasks: FetchReach"):
         get_task("FetchPsh")
