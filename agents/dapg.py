@@ -1,14 +1,14 @@
 """DAPG (Rajeswaran et al. 2018): behaviour cloning, then natural policy gradient with demo-augmented gradients.
 
-The Gaussian policy (a tanh MLP mean on normalised (observation, desired goal), a state-independent log std) is
-first fitted to the demonstrations by MSE on its mean: that is epoch 1, and spends no env steps. Every later
-epoch collects `rollouts` rollouts of every env and takes one NPG step. Its gradient is the policy gradient of the
-rollouts (GAE advantages, standardised, with a value baseline fitted by regression) plus the demo pairs, each
-weighted as if its advantage were w_k = lam0 * lam1**k * max(advantages of the batch) at NPG step k (the paper's
-weighting, which fades the demos out), averaged over rollout and demo pairs together as in mjrl. The natural
-direction x solves F x = g by conjugate gradient on Fisher-vector products (the Hessian of the mean KL on the
-rollout states); the step is scaled so that its quadratic KL estimate, x^T F x / 2 times the squared step, equals
-`kl_delta` (mjrl's normalised step size delta gives half that).
+The Gaussian policy (an MLP mean, tanh-squashed by default, on normalised (observation, desired goal), and a
+state-independent log std) is first fitted to the demonstrations by MSE on its mean: that is epoch 1, and spends
+no env steps. Every later epoch collects `rollouts` rollouts of every env and takes one NPG step. Its gradient is
+the policy gradient of the rollouts (GAE advantages, standardised, with a value baseline fitted by regression)
+plus the demo pairs, each weighted as if its advantage were w_k = lam0 * lam1**k * max(advantages of the batch)
+at NPG step k (the paper's weighting, which fades the demos out), averaged over rollout and demo pairs together
+as in mjrl. The natural direction x solves F x = g by conjugate gradient on Fisher-vector products (the Hessian
+of the mean KL on the rollout states); the step is scaled so that its quadratic KL estimate, x^T F x / 2 times
+the squared step, equals `kl_delta` (mjrl's normalised step size delta gives half that).
 
 The input normalisers are fitted on the demonstrations and then frozen, so that the NPG step is the only thing
 that changes the policy. Timeouts are truncations: V(s_T) bootstraps the last step.
@@ -36,7 +36,7 @@ from testbed.types import Budget, EpochStats, Obs
 
 @dataclass(frozen=True)
 class DAPGConfig:
-    """Hyper-parameters of DAPG (defaults after mjrl's DAPG configs, scaled to 50-step Fetch episodes)."""
+    """Hyper-parameters of DAPG (NPG and demo weights after mjrl's DAPG configs; networks sized as bc's)."""
 
     demos: str = ""
     """Minari dataset id of the demonstrations (required), e.g. fetch-reach-dense/scripted-v0"""
@@ -62,20 +62,20 @@ class DAPGConfig:
     """transitions per value gradient step"""
     vf_lr: float = 1e-3
     """Adam learning rate of the value baseline"""
-    bc_epochs: int = 20
+    bc_epochs: int = 60
     """passes over the demos in the behaviour-cloning pretraining (epoch 1)"""
     bc_batch: int = 256
     """demo pairs per behaviour-cloning step"""
     bc_lr: float = 1e-3
     """Adam learning rate of the behaviour cloning"""
-    hidden: int = 64
-    """units per hidden layer (policy and value)"""
-    layers: int = 2
+    hidden: int = 256
+    """units per hidden layer (policy and value); bc's size: 2 x 64 clones FetchPush's expert too poorly"""
+    layers: int = 3
     """hidden layers"""
     activation: str = "tanh"
     """tanh or relu between hidden layers"""
-    squash: bool = False
-    """tanh on the policy mean"""
+    squash: bool = True
+    """tanh on the policy mean (in [-1, 1], as the demo actions)"""
     init_log_std: float = -1.0
     """initial log std of the action noise (kept by behaviour cloning, then learned by NPG)"""
 

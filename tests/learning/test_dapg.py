@@ -29,8 +29,11 @@ def reach_demos(tmp_path_factory):
 
 def test_dapg_npg_steps_improve_on_the_bc_start_at_the_configured_kl(reach_demos):
     torch.set_num_threads(1)
-    # epoch 1 is BC (no env steps); then 4 NPG steps of 1,000 env steps each, tested on 20 episodes per epoch
-    overrides = [f"demos={DEMOS}", "n_envs=10", "n_workers=0", "rollouts=2", "n_test=20", "kl_delta=0.05"]
+    # epoch 1 is BC (no env steps); then 4 NPG steps of 1,000 env steps each, tested on 20 episodes per epoch.
+    # A small policy (2 x 64, 20 BC passes) leaves room above the BC start: the default 3 x 256 clones the reach
+    # expert almost exactly from 5 demos (test return -0.56), and then NPG has nothing to add
+    overrides = [f"demos={DEMOS}", "n_envs=10", "n_workers=0", "rollouts=2", "n_test=20", "kl_delta=0.05",
+                 "hidden=64", "layers=2", "bc_epochs=20", "squash=false"]
     rows = train(resolve("FetchReach-dense", "dapg", 0, overrides, Budget(epochs=5), reach_demos / "run"))
     assert rows[0]["env_steps"] == 0 and "bc_loss" in rows[0] and rows[-1]["env_steps"] == 4000
     bc_start, last = rows[0]["test_return"], max(r["test_return"] for r in rows[-2:])
