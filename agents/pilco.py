@@ -56,8 +56,9 @@ class PilcoConfig:
     plan_horizon: int = 0
     """steps of the expected-cost rollout; 0 = the task's default (cart-pole: its 40-step horizon; FetchReach:
     15 of its 50 steps, reaching takes fewer than 10)"""
-    policy_iters: int = 40
-    """L-BFGS iterations (or Adam steps) of the policy search per trial"""
+    policy_iters: int = 100
+    """L-BFGS iterations (or Adam steps) of the policy search per trial (PILCO's code: 150 line searches;
+    40 left the cart-pole swing-up in a spinning local optimum in bench/pilco_cartpole.py)"""
     policy_optimizer: str = "lbfgs"
     """lbfgs or adam"""
     policy_lr: float = 0.01
