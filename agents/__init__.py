@@ -25,10 +25,6 @@ def _mpc(model: str):
     return lambda task, cfg, seed: MPCAgent(task, cfg, model, seed)
 
 
-def _has_goals(task) -> bool:
-    return task.goal_dim > 0
-
-
 def _offpolicy(rule: str):
     return lambda task, cfg, seed: OffPolicyAgent(task, cfg, rule, seed)
 
@@ -47,13 +43,13 @@ for _spec in [
     AgentSpec("ddpgfd", "rl+demos", "DDPGfD: prioritised replay keeping demos, n-step loss, L2, demo pretraining",
               DDPGfDConfig, lambda task, cfg, seed: DDPGfDAgent(task, cfg, seed)),
     AgentSpec("mpc_mlp", "model-based", "MPC (CEM) on a deterministic MLP dynamics model, refitted every epoch",
-              MPCConfig, _mpc("mlp"), supports=_has_goals),
+              MPCConfig, _mpc("mlp")),
     AgentSpec("mpc_ensemble", "model-based", "PETS: MPC (CEM) on a probabilistic ensemble with trajectory sampling",
-              MPCConfig, _mpc("ensemble"), supports=_has_goals),
+              MPCConfig, _mpc("ensemble")),
     AgentSpec("mpc_oracle", "model-based", "MPC (CEM) on the MuJoCo simulator itself: the upper bound of planning",
-              OracleMPCConfig, _mpc("mujoco"), supports=_has_goals, needs_states=True),
+              OracleMPCConfig, _mpc("mujoco"), needs_states=True),
 ]:
     register_agent(_spec)
 register_agent(PILCO_SPEC)
 register_agent(AgentSpec("dapg", "rl+demos", "DAPG: BC pretraining, then NPG with demo-augmented gradients (--demos)",
-                         DAPGConfig, lambda task, cfg, seed: DAPGAgent(task, cfg, seed), supports=_has_goals))
+                         DAPGConfig, lambda task, cfg, seed: DAPGAgent(task, cfg, seed)))

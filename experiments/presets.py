@@ -45,6 +45,6 @@ PRESETS: dict[str, Preset] = {
         Preset("push", "FetchPush sparse+dense, ddpg / ddpg_her / ppo, 2 seeds, 20 epochs (~2 h on 2 cores)",
                ("FetchPush", "FetchPush-dense"), THESIS_AGENTS, (0, 1), 20),
         Preset("thesis", "the seed thesis grid: 6 tasks x sparse/dense x ddpg / ddpg_her / ppo, 350 epochs",
-               tuple(TASKS), THESIS_AGENTS, (0,), 350),
+               tuple(t for t, task in TASKS.items() if task.goal_dim > 0), THESIS_AGENTS, (0,), 350),
     ]
 }

@@ -25,7 +25,8 @@ class AgentSpec:
     summary: str
     config_cls: type
     make: Callable[[Task, Any, int], Any]
-    supports: Callable[[Task], bool] = lambda task: True
+    supports: Callable[[Task], bool] = lambda task: task.goal_dim > 0
+    """which tasks the agent can learn; by default the goal tasks (dm-control tasks have no goals)"""
     needs_states: bool = False
     """the agent acts on MuJoCo states: the collector records them and passes them as obs["state"]"""
 

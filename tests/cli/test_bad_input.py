@@ -28,6 +28,8 @@ def _assert_clean_error(res, *needles):
         (["train", "--task", "FetchPush", "--agent", "ddpg_her", "nonsense"], ["field=value"]),
         (["train", "--task", "FetchPush", "--agent", "ddpg_her", "--epochs", "0"], ["--epochs"]),
         (["train", "--task", "FetchPush", "--agent", "ddpg_her", "--epochs", "x"], ["epochs"]),
+        (["train", "--task", "dmc:cartpole-swingup", "--agent", "ddpg_her"], ["cannot serve task"]),
+        (["train", "--task", "dmc:cartpole-swingup", "--agent", "ppo"], ["cannot serve task"]),
         (["compare", "--preset", "huge"], ["unknown preset", "quick"]),
         (["eval", "/nonexistent/run"], ["no run"]),
     ],
