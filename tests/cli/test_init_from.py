@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from tests.helpers import cli
+from tests.helpers import cli, scripted_demos
 
 
 def _rows(run_dir):
@@ -15,17 +15,12 @@ def _rows(run_dir):
 
 @pytest.fixture(scope="module")
 def bc_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("init")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
-    res = cli("demos", "collect", "--task", "FetchReach", "--episodes", "100")
-    assert res.returncode == 0, res.stderr
-    out = root / "bc"
-    res = cli("train", "--task", "FetchReach", "--agent", "bc", "--demos", "fetch-reach/scripted-v0",
-              "--epochs", "2", "--out", str(out), "passes=5", "activation=tanh")
-    assert res.returncode == 0, res.stderr
-    yield out
-    mp.undo()
+    with scripted_demos(tmp_path_factory.mktemp("init"), "FetchReach") as root:
+        out = root / "bc"
+        res = cli("train", "--task", "FetchReach", "--agent", "bc", "--demos", "fetch-reach/scripted-v0",
+                  "--epochs", "2", "--out", str(out), "passes=5", "activation=tanh")
+        assert res.returncode == 0, res.stderr
+        yield out
 
 
 @pytest.mark.parametrize("agent", ["ddpg_her", "ppo"])

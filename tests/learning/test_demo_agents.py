@@ -7,20 +7,15 @@ import pytest
 
 from testbed.train import make_agent, resolve, train
 from testbed.types import Budget
-from tests.helpers import cli
+from tests.helpers import cli, scripted_demos
 
 DEMOS = "fetch-pick-and-place/scripted-v0"
 
 
 @pytest.fixture(scope="module")
 def pnp_demos(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pnp")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("MINARI_DATASETS_PATH", str(root / "minari"))
-    res = cli("demos", "collect", "--task", "FetchPickAndPlace", "--episodes", "100")
-    assert res.returncode == 0, res.stderr
-    yield root
-    mp.undo()
+    with scripted_demos(tmp_path_factory.mktemp("pnp"), "FetchPickAndPlace") as root:
+        yield root
 
 
 def _run(agent: str, root: Path, epochs: int, *overrides: str) -> list[dict]:
