@@ -51,7 +51,8 @@ class MPCConfig:
     particles: int = 5
     """model rollouts per sequence for a stochastic model (PETS uses 20); deterministic models use 1"""
     shaping: str = "dense"
-    """planning cost on sparse tasks: dense adds minus the goal distance (see world_models.cost); none"""
+    """planning cost: none (the task's reward), dense (sparse tasks also pay the goal distance), reach
+    (dense, and tasks with an object also pay the gripper-object distance); see world_models.cost"""
     random_rollouts: int = 1
     """rollouts of every env with uniform random actions before planning starts"""
     rollouts_per_epoch: int = 2

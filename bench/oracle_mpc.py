@@ -2,7 +2,8 @@
 
 The oracle learns nothing, so one epoch of one rollout suffices; the figure is the test success over
 --episodes test episodes. Usage: python bench/oracle_mpc.py [--tasks FetchPush,FetchPickAndPlace]
-[--episodes 10] [--population 64] [--horizon 10] [--iterations 3]
+[--episodes 10] [--population 32] [--horizon 8] [--iterations 2] [--shaping reach]
+[--planner icem] [--elites 8]
 """
 
 from __future__ import annotations
@@ -18,9 +19,12 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--tasks", default="FetchPush,FetchPickAndPlace")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--population", type=int, default=64)
-    p.add_argument("--horizon", type=int, default=10)
-    p.add_argument("--iterations", type=int, default=3)
+    p.add_argument("--population", type=int, default=32)
+    p.add_argument("--horizon", type=int, default=8)
+    p.add_argument("--iterations", type=int, default=2)
+    p.add_argument("--shaping", default="reach")
+    p.add_argument("--planner", default="icem")
+    p.add_argument("--elites", type=int, default=8)
     args = p.parse_args()
 
     from testbed.train import resolve, train
@@ -28,13 +32,14 @@ def main() -> None:
 
     for task in args.tasks.split(","):
         overrides = [f"population={args.population}", f"horizon={args.horizon}", f"iterations={args.iterations}",
-                     "rollouts_per_epoch=1", f"n_test={args.episodes}", "n_envs=2", "n_workers=0",
-                     "planner_settings=elites=8"]
+                     f"shaping={args.shaping}", "rollouts_per_epoch=1", f"n_test={args.episodes}", "n_envs=2",
+                     "n_workers=0", f"planner={args.planner}", f"planner_settings=elites={args.elites}"]
         run = resolve(task, "mpc_oracle", 0, overrides, Budget(epochs=1), OUT / f"{task}_{int(time.time())}")
         t0 = time.perf_counter()
         row = train(run)[-1]
         print(f"{task}: mpc_oracle test success {row['test_success_rate']:.2f} over {args.episodes} episodes "
-              f"(population {args.population}, horizon {args.horizon}, {args.iterations} iterations), "
+              f"({args.planner}, population {args.population}, horizon {args.horizon}, {args.iterations} iterations, "
+              f"{args.shaping} shaping), "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
 
 

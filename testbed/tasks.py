@@ -68,6 +68,8 @@ class Task:
     achieved_slice: tuple[int, int]
     distance_threshold: float
     rotation_threshold: float = 0.0
+    gripper_slice: tuple[int, int] | None = None
+    """where the gripper's position sits inside `observation`, on tasks where it must reach an object first"""
 
     def success(self, achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
         """1.0 where the goal is reached. (..., goal_dim) x (..., goal_dim) -> (...) float32."""
@@ -137,6 +139,7 @@ def _fetch(name: str, base: str, obs_dim: int) -> list[Task]:
             act_dim=4,
             achieved_slice=(0, 3) if obs_dim == 10 else (3, 6),
             distance_threshold=0.05,
+            gripper_slice=None if obs_dim == 10 else (0, 3),
         )
         for suffix in ("", "-dense")
     ]

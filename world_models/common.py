@@ -80,6 +80,14 @@ def achieved_of(task: Task | None, obs: Tensor) -> Tensor:
     return obs[..., lo:hi]
 
 
+def gripper_of(task: Task | None, obs: Tensor) -> Tensor:
+    """The gripper's position inside a (predicted) flat observation, via task.gripper_slice. (..., D) -> (..., 3)."""
+    if task is None or task.gripper_slice is None:
+        raise ValueError(f"{getattr(task, 'name', 'this model')} has no gripper to reach an object with")
+    lo, hi = task.gripper_slice
+    return obs[..., lo:hi]
+
+
 def step_grad(*tensors: Tensor) -> bool:
     """Build an autograd graph through a model step only when an input asks for gradients."""
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)

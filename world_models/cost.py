@@ -21,7 +21,7 @@ from testbed.tasks import Task
 from world_models import reward as R
 from world_models.rollout import rollout
 
-SHAPINGS = ("none", "dense")
+SHAPINGS = ("none", "dense", "reach")
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,9 @@ class CostConfig:
     shaping: str = "dense"
     """none: the task's own reward; dense: on a sparse task, also subtract the goal distance every
     step (Fetch: the Euclidean distance, Hand: 10 * position + rotation distance), so planners get
-    a signal before any sample reaches the goal; a dense task is unchanged"""
+    a signal before any sample reaches the goal; a dense task is unchanged; reach: dense, and on the
+    tasks with an object (Push, Slide, PickAndPlace) also subtract the gripper's distance to the
+    object every step, so the planner goes to the object before any sample moves it"""
 
     def __post_init__(self) -> None:
         require_positive(self, "particles")
@@ -56,7 +58,8 @@ def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int
     goal_t = torch.as_tensor(np.asarray(goal), dtype=dtype).reshape(-1)
     if goal_t.shape[0] != task.goal_dim:
         raise ValueError(f"goal must have {task.goal_dim} entries for {task.name}, got {goal_t.shape[0]}")
-    dense = cfg.shaping == "dense" and task.reward_type == "sparse"
+    dense = cfg.shaping != "none" and task.reward_type == "sparse"
+    reach = cfg.shaping == "reach" and task.gripper_slice is not None
 
     @torch.no_grad()
     def cost(actions: Tensor) -> Tensor:
@@ -67,6 +70,8 @@ def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int
         r = R.reward(task, ach, goal_t)
         if dense:
             r = r - R.goal_distance(task, ach, goal_t)
+        if reach:
+            r = r - torch.linalg.vector_norm(model.gripper(traj[:, 1:]) - ach, dim=-1)
         return -r.sum(1).view(p, n_part).mean(1).to(torch.float32)
 
     return cost

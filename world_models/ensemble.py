@@ -27,6 +27,7 @@ from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
 from world_models.common import (
     achieved_of,
+    gripper_of,
     model_inputs,
     require_choice,
     require_fitted,
@@ -299,6 +300,10 @@ class EnsembleModel:
     def achieved(self, obs: Tensor) -> Tensor:
         """(..., D) -> (..., G), via task.achieved_slice."""
         return achieved_of(self.task, obs)
+
+    def gripper(self, obs: Tensor) -> Tensor:
+        """(..., D) -> (..., 3), via task.gripper_slice."""
+        return gripper_of(self.task, obs)
 
     # checkpoints --------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -123,8 +123,9 @@ class MujocoModel:
         self._fingers = [_joint_qposadr(m, f"robot0:{s}_gripper_finger_joint") for s in ("l", "r")]
         self._ctrl_qpos = [None if m.actuator_biastype[i] == 0 else int(m.jnt_qposadr[m.actuator_trnid[i, 0]])
                            for i in range(m.nu)]
-        site = "object0" if self.env.has_object else "robot0:grip"
-        self._site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
+        grip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "robot0:grip")
+        obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "object0") if self.env.has_object else grip
+        self._sites = {"gripper": grip, "achieved": obj}
 
     # the simulator ------------------------------------------------------------------------------
     def _scratch(self) -> tuple[Any, dict[str, np.ndarray]]:
@@ -135,7 +136,8 @@ class MujocoModel:
             views = {"ctrl": d.ctrl, "qpos": d.qpos}
             if self.task.family == "fetch":
                 views.update(xpos=d.xpos[self._body], xquat=d.xquat[self._body], mocap_pos=d.mocap_pos[self._mocap],
-                             mocap_quat=d.mocap_quat[self._mocap], site=d.site_xpos[self._site])
+                             mocap_quat=d.mocap_quat[self._mocap],
+                             **{k: d.site_xpos[i] for k, i in self._sites.items()})
             cached = self._local.scratch = (d, views)
         return cached
 
@@ -162,12 +164,12 @@ class MujocoModel:
                 v["qpos"][self._fingers] = 0.0
             mujoco.mj_getState(m, d, out[i], STATE_SPEC)
 
-    def _site_chunk(self, states: np.ndarray, out: np.ndarray) -> None:
+    def _site_chunk(self, states: np.ndarray, out: np.ndarray, site: str = "achieved") -> None:
         m, (d, v) = self.model, self._scratch()
         for i in range(len(states)):
             mujoco.mj_setState(m, d, states[i], STATE_SPEC)
             mujoco.mj_kinematics(m, d)
-            out[i] = v["site"]
+            out[i] = v[site]
 
     def _parallel(self, fn: Any, n: int, *arrays: np.ndarray) -> None:
         """fn(*(a[lo:hi] for a in arrays)) over contiguous pieces of range(n), on the thread pool."""
@@ -203,9 +205,18 @@ class MujocoModel:
         if self.task.family == "hand":
             lo = self._qpos0 + self._object_qpos
             return obs[..., lo:lo + 7]
+        return self._site(obs, "achieved")
+
+    def gripper(self, obs: Tensor) -> Tensor:
+        """The Fetch grip site's position in states (..., S) -> (..., 3)."""
+        if self.task.gripper_slice is None:
+            raise ValueError(f"{self.task.name} has no gripper to reach an object with")
+        return self._site(obs, "gripper")
+
+    def _site(self, obs: Tensor, site: str) -> Tensor:
         flat = np.ascontiguousarray(obs.detach().cpu().numpy().reshape(-1, self.state_dim), np.float64)
         out = np.empty((len(flat), 3))
-        self._parallel(self._site_chunk, len(flat), flat, out)
+        self._parallel(lambda s, o: self._site_chunk(s, o, site), len(flat), flat, out)
         return torch.from_numpy(out).to(obs.dtype).reshape(*obs.shape[:-1], 3)
 
     def close(self) -> None:

@@ -22,6 +22,7 @@ from testbed.tasks import Task
 from world_models.common import (
     ACTIVATIONS,
     achieved_of,
+    gripper_of,
     model_inputs,
     require_choice,
     require_fitted,
@@ -160,6 +161,10 @@ class MLPModel:
     def achieved(self, obs: Tensor) -> Tensor:
         """(..., D) -> (..., G), via task.achieved_slice."""
         return achieved_of(self.task, obs)
+
+    def gripper(self, obs: Tensor) -> Tensor:
+        """(..., D) -> (..., 3), via task.gripper_slice."""
+        return gripper_of(self.task, obs)
 
     # casadi -------------------------------------------------------------------------------------
     def to_casadi(self, x: Any, u: Any) -> Any:

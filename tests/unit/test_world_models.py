@@ -242,6 +242,28 @@ def test_cost_prefers_moving_the_gripper_towards_the_goal():
     assert shaped.min() > h and len(set(shaped.tolist())) == 3
 
 
+
+def test_reach_shaping_leads_the_gripper_to_the_object_before_it_moves():
+    task = TASKS["FetchPush"]
+    model = MujocoModel(task, MujocoModelConfig(nthread=2))
+    env = task.make_env()
+    obs, _ = env.reset(seed=2)
+    grip, obj, goal = obs["observation"][:3], obs["achieved_goal"], obs["desired_goal"]
+    torch.testing.assert_close(model.gripper(torch.as_tensor(state_of(env))), torch.tensor(grip, dtype=torch.float64))
+    h = 3  # too short to touch the object: it stays where it is
+    seqs = np.zeros((2, h, 4), np.float32)
+    towards = (obj - grip) / np.linalg.norm(obj - grip)
+    seqs[0, :, :3], seqs[1, :, :3] = 0.3 * towards, -0.3 * towards
+    dense = make_cost(model, task, state_of(env), goal, shaping="dense")(torch.tensor(seqs))
+    reach = make_cost(model, task, state_of(env), goal, shaping="reach")(torch.tensor(seqs))
+    assert abs(float(dense[0] - dense[1])) < 1e-6  # the object did not move: dense shaping cannot tell them apart
+    assert reach[0] < reach[1] - 0.05
+    flat = MLPModel(task, seed=0)  # flat observations hold the gripper in task.gripper_slice
+    flat_obs = torch.as_tensor(obs["observation"])
+    torch.testing.assert_close(flat.gripper(flat_obs), flat_obs[:3])
+    with pytest.raises(ValueError, match="no gripper"):
+        MLPModel(TASKS["FetchReach"], seed=0).gripper(torch.zeros(10))
+
 def test_cost_spreads_particles_and_averages_them():
     model = _toy_ensemble("tsinf")
     with torch.no_grad():  # no aleatoric noise: a row's prediction depends only on its elite
