@@ -37,7 +37,7 @@ def _overrides(preset: Preset, jobs: int, task: str, agent: str) -> list[str]:
     per_run = ["n_workers=0", "torch_threads=1"] if jobs > 1 else []
     takes_demos = "demos" in {f.name for f in fields(get_agent(agent).config_cls)}
     demos = [f"demos={demo_id(task)}"] if takes_demos and preset.demo_episodes else []
-    return per_run + demos + list(preset.overrides)
+    return per_run + demos + list(preset.overrides) + list(preset.agent_overrides.get(agent, ()))
 
 
 def _run_cell(task: str, agent: str, seed: int, preset: Preset, run_dir: Path, jobs: int) -> tuple[str, str, int]:

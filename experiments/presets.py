@@ -23,6 +23,8 @@ class Preset:
     """budget in env steps for every run instead of epochs (epochs differ in size between families)"""
     demo_episodes: int = 0
     """scripted demos per task, collected into the report folder for the agents that take --demos"""
+    agent_overrides: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """extra overrides for some agents only, after `overrides` (e.g. how an MPC agent splits its budget)"""
 
     def budget(self) -> Budget:
         return Budget(env_steps=self.steps) if self.steps else Budget(epochs=self.epochs)
@@ -41,7 +43,8 @@ PRESETS: dict[str, Preset] = {
                ("FetchReach", "FetchReach-dense"), MODEL_FREE, (0, 1), 5),
         Preset("families", "FetchReach: the four families side by side (model-free, model-based, imitation, "
                "RL+demos with 100 scripted demos), 1 seed, 3,000 env steps each",
-               ("FetchReach",), FAMILIES, (0,), 0, ("n_test=5",), steps=3000, demo_episodes=100),
+               ("FetchReach",), FAMILIES, (0,), 0, ("n_test=5",), steps=3000, demo_episodes=100,
+               agent_overrides={a: ("rollouts_per_epoch=5",) for a in ("mpc_mlp", "mpc_ensemble")}),
         Preset("push", "FetchPush sparse+dense, ddpg / ddpg_her / ppo, 2 seeds, 20 epochs (~2 h on 2 cores)",
                ("FetchPush", "FetchPush-dense"), THESIS_AGENTS, (0, 1), 20),
         Preset("thesis", "the seed thesis grid: 6 tasks x sparse/dense x ddpg / ddpg_her / ppo, 350 epochs",

@@ -70,6 +70,8 @@ class Task:
     rotation_threshold: float = 0.0
     gripper_slice: tuple[int, int] | None = None
     """where the gripper's position sits inside `observation`, on tasks where it must reach an object first"""
+    grasps: bool = False
+    """the gripper can close on the object (PickAndPlace); on Push and Slide it is blocked and can only push"""
 
     def success(self, achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
         """1.0 where the goal is reached. (..., goal_dim) x (..., goal_dim) -> (...) float32."""
@@ -126,7 +128,7 @@ def make_gym_env(env_id: str, render_mode: str | None = None):
     return gym.make(env_id, render_mode=render_mode)
 
 
-def _fetch(name: str, base: str, obs_dim: int) -> list[Task]:
+def _fetch(name: str, base: str, obs_dim: int, grasps: bool = False) -> list[Task]:
     return [
         Task(
             name=name + suffix,
@@ -140,6 +142,7 @@ def _fetch(name: str, base: str, obs_dim: int) -> list[Task]:
             achieved_slice=(0, 3) if obs_dim == 10 else (3, 6),
             distance_threshold=0.05,
             gripper_slice=None if obs_dim == 10 else (0, 3),
+            grasps=grasps,
         )
         for suffix in ("", "-dense")
     ]
@@ -180,7 +183,7 @@ TASKS: dict[str, Task] = {
         *_fetch("FetchReach", "FetchReach", 10),
         *_fetch("FetchPush", "FetchPush", 25),
         *_fetch("FetchSlide", "FetchSlide", 25),
-        *_fetch("FetchPickAndPlace", "FetchPickAndPlace", 25),
+        *_fetch("FetchPickAndPlace", "FetchPickAndPlace", 25, grasps=True),
         *_hand("HandManipulateBlock"),
         *_hand("HandManipulateEgg"),
         # 0.1 s control (10 physics steps per action); cart-pole episodes 40 steps = 4 s (PILCO's

@@ -34,13 +34,28 @@ class CostConfig:
     """none: the task's own reward; dense: on a sparse task, also subtract the goal distance every
     step (Fetch: the Euclidean distance, Hand: 10 * position + rotation distance), so planners get
     a signal before any sample reaches the goal; a dense task is unchanged; reach: dense, and on the
-    tasks with an object (Push, Slide, PickAndPlace) also subtract the gripper's distance to the
-    object every step, so the planner goes to the object before any sample moves it"""
+    tasks with an object (Push, Slide, PickAndPlace) also subtract the gripper's distance to where
+    it should be (see reach_target) every step, so the planner goes to the object before any
+    sampled sequence has moved it"""
 
     def __post_init__(self) -> None:
         require_positive(self, "particles")
         if self.shaping not in SHAPINGS:
             raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, not {self.shaping!r}")
+
+
+PUSH_OFFSET = 0.03
+"""metres behind the object's centre, seen from the goal, where a gripper that can only push aims"""
+
+
+def reach_target(task: Task, achieved: Tensor, goal: Tensor) -> Tensor:
+    """Where reach shaping draws the gripper: the object's centre when it can grasp it (PickAndPlace),
+    else PUSH_OFFSET behind it on the line from the goal, so moving towards it pushes the object
+    goalwards (Push, Slide). (..., 3) x (3,) -> (..., 3)."""
+    if task.grasps:
+        return achieved
+    away = achieved - goal
+    return achieved + PUSH_OFFSET * away / torch.linalg.vector_norm(away, dim=-1, keepdim=True).clamp(min=1e-6)
 
 
 def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,
@@ -70,8 +85,8 @@ def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int
         r = R.reward(task, ach, goal_t)
         if dense:
             r = r - R.goal_distance(task, ach, goal_t)
-        if reach:
-            r = r - torch.linalg.vector_norm(model.gripper(traj[:, 1:]) - ach, dim=-1)
+        if reach:  # within the success distance of the object counts as there, so it can rest beside it
+            r = r - torch.linalg.vector_norm(model.gripper(traj[:, 1:]) - reach_target(task, ach, goal_t), dim=-1)
         return -r.sum(1).view(p, n_part).mean(1).to(torch.float32)
 
     return cost

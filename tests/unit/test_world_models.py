@@ -15,7 +15,7 @@ from world_models import diagnostics as dg
 from world_models import reward as R
 from world_models.cli import model_check
 from world_models.common import NotFittedError
-from world_models.cost import CostConfig, make_cost
+from world_models.cost import PUSH_OFFSET, CostConfig, make_cost, reach_target
 from world_models.ensemble import EnsembleConfig, EnsembleModel
 from world_models.gp import GPConfig, GPModel, GPRegressor, rbf
 from world_models.ground_truth import MujocoModel, MujocoModelConfig, state_of
@@ -250,19 +250,25 @@ def test_reach_shaping_leads_the_gripper_to_the_object_before_it_moves():
     obs, _ = env.reset(seed=2)
     grip, obj, goal = obs["observation"][:3], obs["achieved_goal"], obs["desired_goal"]
     torch.testing.assert_close(model.gripper(torch.as_tensor(state_of(env))), torch.tensor(grip, dtype=torch.float64))
+    target = reach_target(task, torch.tensor(obj), torch.tensor(goal)).numpy()
+    assert np.isclose(np.linalg.norm(target - obj), PUSH_OFFSET)  # behind the object, seen from the goal
+    assert np.linalg.norm(target - goal) > np.linalg.norm(obj - goal)
     h = 3  # too short to touch the object: it stays where it is
     seqs = np.zeros((2, h, 4), np.float32)
-    towards = (obj - grip) / np.linalg.norm(obj - grip)
+    towards = (target - grip) / np.linalg.norm(target - grip)
     seqs[0, :, :3], seqs[1, :, :3] = 0.3 * towards, -0.3 * towards
     dense = make_cost(model, task, state_of(env), goal, shaping="dense")(torch.tensor(seqs))
     reach = make_cost(model, task, state_of(env), goal, shaping="reach")(torch.tensor(seqs))
     assert abs(float(dense[0] - dense[1])) < 1e-6  # the object did not move: dense shaping cannot tell them apart
     assert reach[0] < reach[1] - 0.05
+    pick = TASKS["FetchPickAndPlace"]  # a gripper that can grasp aims at the object's centre
+    torch.testing.assert_close(reach_target(pick, torch.tensor(obj), torch.tensor(goal)), torch.tensor(obj))
     flat = MLPModel(task, seed=0)  # flat observations hold the gripper in task.gripper_slice
     flat_obs = torch.as_tensor(obs["observation"])
     torch.testing.assert_close(flat.gripper(flat_obs), flat_obs[:3])
     with pytest.raises(ValueError, match="no gripper"):
         MLPModel(TASKS["FetchReach"], seed=0).gripper(torch.zeros(10))
+
 
 def test_cost_spreads_particles_and_averages_them():
     model = _toy_ensemble("tsinf")
