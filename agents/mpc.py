@@ -50,9 +50,10 @@ class MPCConfig:
     """planner iterations per env step"""
     particles: int = 5
     """model rollouts per sequence for a stochastic model (PETS uses 20); deterministic models use 1"""
-    shaping: str = "dense"
+    shaping: str = "reach"
     """planning cost: none (the task's reward), dense (sparse tasks also pay the goal distance), reach
-    (dense, and tasks with an object also pay the gripper-object distance); see world_models.cost"""
+    (dense, and on tasks with an object the gripper also pays its distance to the object); see
+    world_models.cost. On FetchReach and the Hand tasks reach is the same as dense"""
     random_rollouts: int = 1
     """rollouts of every env with uniform random actions before planning starts"""
     rollouts_per_epoch: int = 2

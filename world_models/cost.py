@@ -30,7 +30,7 @@ class CostConfig:
 
     particles: int = 20
     """model rollouts per action sequence (PETS: 20); deterministic models need 1"""
-    shaping: str = "dense"
+    shaping: str = "reach"
     """none: the task's own reward; dense: on a sparse task, also subtract the goal distance every
     step (Fetch: the Euclidean distance, Hand: 10 * position + rotation distance), so planners get
     a signal before any sample reaches the goal; a dense task is unchanged; reach: dense, and on the
