@@ -77,10 +77,17 @@ class MPCConfig:
 
 @dataclass(frozen=True)
 class OracleMPCConfig(MPCConfig):
-    """Planning on the simulator: no model to seed with random data."""
+    """Planning on the simulator: no model to seed with random data, and a small iCEM population,
+    because every sequence is stepped in MuJoCo (bench/oracle_mpc.py: 10/10 on Push and PickAndPlace)."""
 
+    planner: str = "icem"
+    """planner: random, cem, icem, mppi (sampling), or casadi (IPOPT on the mlp model's exact derivatives)"""
+    population: int = 32
+    """action sequences per planner iteration"""
     random_rollouts: int = 0
     """rollouts of every env with uniform random actions before planning starts"""
+    planner_settings: str = "elites=8"
+    """extra planner config as comma-separated field=value, e.g. elites=20,alpha=0.1"""
 
 
 class MPCAgent:

@@ -1,8 +1,8 @@
-"""mpc_oracle (CEM on the MuJoCo simulator itself) test success on FetchPush and FetchPickAndPlace.
+"""mpc_oracle (iCEM on the MuJoCo simulator itself) test success on FetchPush and FetchPickAndPlace.
 
 The oracle learns nothing, so one epoch of one rollout suffices; the figure is the test success over
 --episodes test episodes. Usage: python bench/oracle_mpc.py [--tasks FetchPush,FetchPickAndPlace]
-[--episodes 10] [--population 32] [--horizon 8] [--iterations 2] [--shaping reach]
+[--episodes 10] [--population 32] [--horizon 10] [--iterations 3] [--shaping reach]
 [--planner icem] [--elites 8]
 """
 
@@ -20,8 +20,8 @@ def main() -> None:
     p.add_argument("--tasks", default="FetchPush,FetchPickAndPlace")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--population", type=int, default=32)
-    p.add_argument("--horizon", type=int, default=8)
-    p.add_argument("--iterations", type=int, default=2)
+    p.add_argument("--horizon", type=int, default=10)
+    p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--shaping", default="reach")
     p.add_argument("--planner", default="icem")
     p.add_argument("--elites", type=int, default=8)

@@ -9,10 +9,16 @@ import numpy as np
 
 from experiments.grid import cell_dir, cells
 from experiments.presets import Preset
+from testbed.registry import get_agent
 from testbed.runs import read_metrics
 from testbed.tasks import TASKS
 
 THRESHOLD = 0.9
+FAMILY_COLOURS = {"model-free": "tab:blue", "model-based": "tab:red", "imitation": "tab:green",
+                  "rl+demos": "tab:purple"}
+"""one colour per family in success.png; agents of a family differ by marker and line style"""
+MARKERS = ("o", "s", "^", "D", "v", "P")
+STYLES = ("-", "--", ":", "-.")
 
 
 def run_summary(rows: list[dict[str, float]]) -> dict[str, float | None]:
@@ -69,7 +75,7 @@ def write_markdown(preset: Preset, report_dir: Path, results: list[dict]) -> Non
              f"Seeds {list(preset.seeds)}, {budget} per run, {THRESHOLD:.0%} threshold. "
              "Test success is the success rate of the deterministic policy over the test episodes after each epoch.",
              "", "## Max test success rate (epoch first reached), seed-mean curve", ""]
-    lines += ["| agent | " + " | ".join(preset.tasks) + " |", "|---" * (len(preset.tasks) + 1) + "|"]
+    lines += ["| agent | family | " + " | ".join(preset.tasks) + " |", "|---" * (len(preset.tasks) + 2) + "|"]
     for agent in preset.agents:
         cellv = []
         for task in preset.tasks:
@@ -79,7 +85,7 @@ def write_markdown(preset: Preset, report_dir: Path, results: list[dict]) -> Non
             epochs, s = _mean_curve(curves[(task, agent)])
             m = s.mean(0)
             cellv.append(f"{m.max():.2f} ({int(epochs[int(np.argmax(m))])})")
-        lines.append(f"| {agent} | " + " | ".join(cellv) + " |")
+        lines.append(f"| {agent} | {get_agent(agent).family} | " + " | ".join(cellv) + " |")
     lines += ["", "## Final test success (mean ± std over seeds) and env steps to 0.9 (median of seeds that got there)",
               "", "| task | agent | final success | steps to 0.9 | seeds reaching 0.9 | wall s (mean) |",
               "|---|---|---|---|---|---|"]
@@ -109,25 +115,34 @@ def plot(preset: Preset, report_dir: Path) -> None:
     cols = min(n, 4)
     rows = (n + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.2 * rows), squeeze=False, sharey=True)
+    rank: dict[str, int] = {}  # an agent's place within its family: its marker and line style
+    for agent in preset.agents:
+        family = get_agent(agent).family
+        rank[agent] = sum(get_agent(a).family == family for a in rank)
     for ax, task in zip(axes.flat, preset.tasks):
         for agent in preset.agents:
             if (task, agent) not in curves:
                 continue
+            family, k = get_agent(agent).family, rank[agent]
+            colour = FAMILY_COLOURS.get(family, "tab:gray")
             steps, s = _mean_curve(curves[(task, agent)], "env_steps")
             if steps.max() == 0:  # learns from demos only (bc): its best success as a level
-                ax.axhline(s.mean(0).max(), linestyle="--", label=f"{agent} (no env steps)")
+                ax.axhline(s.mean(0).max(), color=colour, linestyle=STYLES[k % len(STYLES)],
+                           label=f"{agent} ({family}, no env steps)")
                 continue
-            ax.plot(steps, s.mean(0), label=agent)
-            ax.fill_between(steps, s.min(0), s.max(0), alpha=0.2)
+            ax.plot(steps, s.mean(0), color=colour, linestyle=STYLES[k % len(STYLES)],
+                    marker=MARKERS[k % len(MARKERS)], markersize=7 - 1.5 * (k % 3), label=f"{agent} ({family})")
+            ax.fill_between(steps, s.min(0), s.max(0), color=colour, alpha=0.15)
         ax.set_title(task)
         ax.set_xlabel("env steps")
         ax.set_ylim(-0.05, 1.05)
     for ax in axes.flat[n:]:
         ax.axis("off")
     axes[0][0].set_ylabel("test success rate")
-    axes[0][0].legend(fontsize=8)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
-    fig.savefig(report_dir / "success.png", dpi=100)
+    fig.savefig(report_dir / "success.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
 
 

@@ -172,7 +172,7 @@ def evaluate_cmd(
 
 @app.command()
 def compare(
-    preset: str = typer.Option("quick", help="grid preset, see `testbed compare --list`"),
+    preset: str = typer.Option("families", help="grid preset, see `testbed compare --list`"),
     out: Path | None = typer.Option(None, help="report folder (default reports/<preset>); an existing one is resumed"),
     jobs: int = typer.Option(0, help="runs in parallel (0 = one per core)"),
     list_presets: bool = typer.Option(False, "--list", help="list the presets and exit"),

@@ -25,6 +25,14 @@ def test_mpc_mlp_with_the_casadi_planner_reaches_fetch_reach_goals(tmp_path):
     assert "casadi_failures" in rows[-1]
 
 
+def test_mpc_oracle_plans_on_the_simulator_to_fetch_reach_goals(tmp_path):
+    run = resolve("FetchReach", "mpc_oracle", 0, ["n_test=2", "horizon=5", "population=16", "iterations=2",
+                                                  "rollouts_per_epoch=1"], Budget(epochs=1), tmp_path / "oracle")
+    assert run.agent_cfg.planner == "icem" and run.agent_cfg.random_rollouts == 0
+    rows = train(run)
+    assert rows[-1]["train_success_rate"] >= 0.5 and rows[-1]["test_success_rate"] == 1.0, rows
+
+
 @pytest.mark.parametrize("overrides, needle", [
     (["horizon=0"], "horizon"),
     (["population=0"], "population"),
