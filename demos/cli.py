@@ -84,7 +84,8 @@ def collect(
         rate = c.env_steps / (time.perf_counter() - start)
     data = ds.write(dataset_id, t, kept, name, noise)
     success = data.storage.metadata["testbed_success_rate"]
-    console.print(f"wrote {dataset_id}: {n_kept} episodes ({tried} tried), success {success:.2f}, "
+    tried_note = f" ({tried} tried)" if only_success else ""  # else only the last batch's surplus was dropped
+    console.print(f"wrote {dataset_id}: {n_kept} episodes{tried_note}, success {success:.2f}, "
                   f"{rate:.0f} env steps/s, in {ds.datasets_path()}")
 
 
