@@ -54,6 +54,9 @@ class MPCConfig:
     """planning cost: none (the task's reward), dense (sparse tasks also pay the goal distance), reach
     (dense, and on tasks with an object the gripper also pays its distance to the object); see
     world_models.cost. On FetchReach and the Hand tasks reach is the same as dense"""
+    risk: float = 0.0
+    """pessimism of a stochastic model's plans: each step pays risk x the particles' spread of the
+    predicted achieved goal (see world_models.cost); 0 is plain PETS"""
     random_rollouts: int = 1
     """rollouts of every env with uniform random actions before planning starts"""
     rollouts_per_epoch: int = 2
@@ -71,8 +74,8 @@ class MPCConfig:
             raise ValueError(f"planner must be one of {', '.join((*SAMPLING, CASADI))}, not {self.planner!r}")
         if self.shaping not in SHAPINGS:
             raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, not {self.shaping!r}")
-        if self.random_rollouts < 0 or self.action_noise < 0:
-            raise ValueError("random_rollouts and action_noise must be >= 0")
+        if self.random_rollouts < 0 or self.action_noise < 0 or self.risk < 0:
+            raise ValueError("random_rollouts, action_noise and risk must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -135,7 +138,7 @@ class MPCAgent:
                 actions[i] = planner.plan(start[i].astype(np.float64), obs["desired_goal"][i])[0]
                 continue
             cost = make_cost(self.model, self.task, start[i], obs["desired_goal"][i], self.cfg.particles,
-                             self.cfg.shaping, self.gen)
+                             self.cfg.shaping, self.gen, self.cfg.risk)
             actions[i] = planner.plan(cost)[0]
         if explore and self.cfg.action_noise:
             actions += self.cfg.action_noise * self.rng.standard_normal(actions.shape).astype(np.float32)

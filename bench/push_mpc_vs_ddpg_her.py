@@ -1,7 +1,7 @@
 """FetchPush sparse: mpc_ensemble (PETS) vs ddpg_her test success at equal env steps, same seed, one run.
 
 Usage: python bench/push_mpc_vs_ddpg_her.py [--steps 2000] [--seed 0] [--n-test 10] [--shaping reach]
-    [--rollouts-per-epoch 3]
+    [--rollouts-per-epoch 3] [--risk 0] [--agents mpc_ensemble,ddpg_her]
 Prints both curves against env steps, then for each success level the first env step each agent
 reached it at (the sample-efficiency ratio is ddpg_her's steps over mpc_ensemble's).
 """
@@ -27,14 +27,17 @@ def main() -> None:
     p.add_argument("--n-test", type=int, default=10)
     p.add_argument("--shaping", default="reach")
     p.add_argument("--rollouts-per-epoch", type=int, default=3)
+    p.add_argument("--risk", type=float, default=0.0)
+    p.add_argument("--agents", default="mpc_ensemble,ddpg_her")
     args = p.parse_args()
 
     from testbed.train import resolve, train
     from testbed.types import Budget
 
     runs = {"mpc_ensemble": [f"n_test={args.n_test}", f"shaping={args.shaping}",
-                             f"rollouts_per_epoch={args.rollouts_per_epoch}"],
+                             f"rollouts_per_epoch={args.rollouts_per_epoch}", f"risk={args.risk}"],
             "ddpg_her": [f"n_test={args.n_test}", "n_cycles=10"]}
+    runs = {a: runs[a] for a in args.agents.split(",")}
     curves: dict[str, list[tuple[int, float]]] = {}
     for agent, overrides in runs.items():
         run = resolve("FetchPush", agent, args.seed, overrides, Budget(env_steps=args.steps),

@@ -38,8 +38,15 @@ class CostConfig:
     it should be (see reach_target) every step, so the planner goes to the object before any
     sampled sequence has moved it"""
 
+    risk: float = 0.0
+    """pessimism: every step also pays risk x the spread (std over a sequence's particles, in metres)
+    of the predicted achieved goal, so plans keep away from where the ensemble's members disagree;
+    0 is plain PETS"""
+
     def __post_init__(self) -> None:
         require_positive(self, "particles")
+        if self.risk < 0:
+            raise ValueError(f"risk must be >= 0, not {self.risk}")
         if self.shaping not in SHAPINGS:
             raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, not {self.shaping!r}")
 
@@ -59,13 +66,14 @@ def reach_target(task: Task, achieved: Tensor, goal: Tensor) -> Tensor:
 
 
 def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,
-              shaping: str = CostConfig.shaping, generator: torch.Generator | None = None) -> TrajectoryCost:
+              shaping: str = CostConfig.shaping, generator: torch.Generator | None = None,
+              risk: float = CostConfig.risk) -> TrajectoryCost:
     """The cost closure for planning from `obs` (D,) (a simulator state for the mujoco model)
-    towards `goal` (G,); see the module docstring and CostConfig for particles and shaping.
+    towards `goal` (G,); see the module docstring and CostConfig for particles, shaping and risk.
 
     A model whose `deterministic` attribute is true (mlp, mujoco, gp with step_mode mean, ensemble
     with propagation mean) gives identical particles, so it is rolled out once per sequence."""
-    cfg = CostConfig(particles, shaping)  # validates
+    cfg = CostConfig(particles, shaping, risk)  # validates
     R.require_goals(task)
     n_part = 1 if getattr(model, "deterministic", False) else cfg.particles
     dtype = getattr(model, "dtype", torch.float32)
@@ -85,8 +93,12 @@ def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int
         r = R.reward(task, ach, goal_t)
         if dense:
             r = r - R.goal_distance(task, ach, goal_t)
-        if reach:  # within the success distance of the object counts as there, so it can rest beside it
+        if reach:
             r = r - torch.linalg.vector_norm(model.gripper(traj[:, 1:]) - reach_target(task, ach, goal_t), dim=-1)
-        return -r.sum(1).view(p, n_part).mean(1).to(torch.float32)
+        out = -r.sum(1).view(p, n_part).mean(1)
+        if cfg.risk and n_part > 1:
+            spread = ach.reshape(p, n_part, *ach.shape[1:]).std(1)  # (P, H, G)
+            out = out + cfg.risk * torch.linalg.vector_norm(spread, dim=-1).sum(1)
+        return out.to(torch.float32)
 
     return cost

@@ -39,6 +39,7 @@ def test_mpc_oracle_plans_on_the_simulator_to_fetch_reach_goals(tmp_path):
     (["planner=lbfgs"], "planner must be one of"),
     (["planner_settings=elites=1000"], "elites"),
     (["model_settings=members=0"], "members"),
+    (["risk=-1"], "risk"),
 ])
 def test_bad_planner_and_model_settings_are_one_line_errors(tmp_path, overrides, needle):
     with pytest.raises((UserError, ValueError), match=needle):

@@ -290,6 +290,28 @@ def test_cost_spreads_particles_and_averages_them():
     assert CostConfig().particles == 20
 
 
+
+def test_risk_charges_the_particles_spread_where_the_members_disagree():
+    model = _toy_ensemble("tsinf")
+    with torch.no_grad():  # no aleatoric noise: the spread is the elites' disagreement alone
+        model.net.max_logvar.fill_(-40.0)
+        model.net.min_logvar.fill_(-50.0)
+    goal = np.array([0.5, 0.5])
+    seqs = torch.zeros(2, 5, 1)
+    seqs[1] = 1.0
+    start = np.array([4.0, -4.0])  # far outside the data's [-1, 1]: the elites disagree there
+
+    def costs(risk: float, obs: np.ndarray) -> torch.Tensor:
+        return make_cost(model, TOY, obs, goal, particles=6, shaping="none", generator=torch.Generator(),
+                         risk=risk)(seqs)
+
+    extra_far = costs(1.0, start) - costs(0.0, start)
+    extra_near = costs(1.0, np.zeros(2)) - costs(0.0, np.zeros(2))
+    assert torch.all(extra_far > 0) and torch.all(extra_near >= 0)
+    assert extra_far.min() > 5 * extra_near.max()
+    with pytest.raises(ValueError, match="risk must be >= 0"):
+        CostConfig(risk=-1.0)
+
 def test_mlp_on_fetchreach_random_transitions_has_low_one_step_error():
     task = TASKS["FetchReach"]
     train = dg.collect_random(task, 20, seed=0)  # 1000 transitions
