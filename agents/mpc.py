@@ -24,7 +24,7 @@ from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
-from world_models.cost import SHAPINGS, make_cost
+from world_models.cost import CostConfig, make_cost
 from world_models.registry import get_model
 
 SAMPLING = ("random", "cem", "icem", "mppi")
@@ -69,13 +69,12 @@ class MPCConfig:
     """extra planner config as comma-separated field=value, e.g. elites=20,alpha=0.1"""
 
     def __post_init__(self) -> None:
-        require_positive(self, "horizon", "population", "iterations", "particles", "rollouts_per_epoch")
+        require_positive(self, "horizon", "population", "iterations", "rollouts_per_epoch")
         if self.planner not in (*SAMPLING, CASADI):
             raise ValueError(f"planner must be one of {', '.join((*SAMPLING, CASADI))}, not {self.planner!r}")
-        if self.shaping not in SHAPINGS:
-            raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, not {self.shaping!r}")
-        if self.random_rollouts < 0 or self.action_noise < 0 or self.risk < 0:
-            raise ValueError("random_rollouts, action_noise and risk must be >= 0")
+        CostConfig(self.particles, self.shaping, self.risk)  # the cost's own checks of its settings
+        if self.random_rollouts < 0 or self.action_noise < 0:
+            raise ValueError("random_rollouts and action_noise must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -83,14 +82,11 @@ class OracleMPCConfig(MPCConfig):
     """Planning on the simulator: no model to seed with random data, and a small iCEM population,
     because every sequence is stepped in MuJoCo (bench/oracle_mpc.py: 10/10 on Push and PickAndPlace)."""
 
+    # new defaults only: MPCConfig's docstrings describe these fields (field_docs reads the bases)
     planner: str = "icem"
-    """planner: random, cem, icem, mppi (sampling), or casadi (IPOPT on the mlp model's exact derivatives)"""
     population: int = 32
-    """action sequences per planner iteration"""
     random_rollouts: int = 0
-    """rollouts of every env with uniform random actions before planning starts"""
     planner_settings: str = "elites=8"
-    """extra planner config as comma-separated field=value, e.g. elites=20,alpha=0.1"""
 
 
 class MPCAgent:

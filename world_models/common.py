@@ -80,10 +80,15 @@ def achieved_of(task: Task | None, obs: Tensor) -> Tensor:
     return obs[..., lo:hi]
 
 
-def gripper_of(task: Task | None, obs: Tensor) -> Tensor:
-    """The gripper's position inside a (predicted) flat observation, via task.gripper_slice. (..., D) -> (..., 3)."""
+def require_gripper(task: Task | None) -> None:
+    """ValueError for a model without a task, or a task without an object for a gripper to reach."""
     if task is None or task.gripper_slice is None:
         raise ValueError(f"{getattr(task, 'name', 'this model')} has no gripper to reach an object with")
+
+
+def gripper_of(task: Task | None, obs: Tensor) -> Tensor:
+    """The gripper's position inside a (predicted) flat observation, via task.gripper_slice. (..., D) -> (..., 3)."""
+    require_gripper(task)
     lo, hi = task.gripper_slice
     return obs[..., lo:hi]
 

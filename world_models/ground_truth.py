@@ -39,6 +39,7 @@ from testbed.config import require_positive
 from testbed.errors import UserError
 from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task, make_gym_env
+from world_models.common import require_gripper
 
 _QUAT_DELTA = np.array([1.0, 0.0, 1.0, 0.0])  # fetch_env._set_action's fixed rotation, added to the quat
 
@@ -164,7 +165,7 @@ class MujocoModel:
                 v["qpos"][self._fingers] = 0.0
             mujoco.mj_getState(m, d, out[i], STATE_SPEC)
 
-    def _site_chunk(self, states: np.ndarray, out: np.ndarray, site: str = "achieved") -> None:
+    def _site_chunk(self, states: np.ndarray, out: np.ndarray, site: str) -> None:
         m, (d, v) = self.model, self._scratch()
         for i in range(len(states)):
             mujoco.mj_setState(m, d, states[i], STATE_SPEC)
@@ -209,8 +210,7 @@ class MujocoModel:
 
     def gripper(self, obs: Tensor) -> Tensor:
         """The Fetch grip site's position in states (..., S) -> (..., 3)."""
-        if self.task.gripper_slice is None:
-            raise ValueError(f"{self.task.name} has no gripper to reach an object with")
+        require_gripper(self.task)
         return self._site(obs, "gripper")
 
     def _site(self, obs: Tensor, site: str) -> Tensor:
