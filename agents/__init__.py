@@ -1,6 +1,7 @@
 """Learners that act in an env. Importing this package registers them in testbed.registry.AGENTS."""
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 from agents.bc import BCAgent, BCConfig
 from agents.dapg import DAPGAgent, DAPGConfig
@@ -10,7 +11,7 @@ from agents.mpc import MPCAgent, MPCConfig, OracleMPCConfig
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from agents.pilco import PILCO_SPEC
 from agents.ppo import PPOAgent, PPOConfig
-from testbed.registry import AgentSpec, register_agent
+from testbed.registry import AGENTS, AgentSpec, register_agent
 
 
 @dataclass(frozen=True)
@@ -53,3 +54,9 @@ for _spec in [
 register_agent(PILCO_SPEC)
 register_agent(AgentSpec("dapg", "rl+demos", "DAPG: BC pretraining, then NPG with demo-augmented gradients (--demos)",
                          DAPGConfig, lambda task, cfg, seed: DAPGAgent(task, cfg, seed)))
+
+SETTINGS = Path(__file__).parent / "settings"
+"""Tuned settings per agent and task, one TOML file per agent (testbed/settings.py)."""
+for _name, _spec in list(AGENTS.items()):
+    if (SETTINGS / f"{_name}.toml").exists():
+        register_agent(replace(_spec, settings_file=SETTINGS / f"{_name}.toml"))

@@ -53,6 +53,8 @@ class DDPGfDConfig(OffPolicyConfig):
         if not self.demos:
             raise ValueError("ddpgfd needs a dataset: --demos ID (see `testbed demos list`)")
         require_positive(self, "n_step")
+        if self.workers != 1:
+            raise ValueError("ddpgfd keeps one prioritised replay: workers must be 1")
         for name in ("n_step_weight", "weight_decay", "pretrain_steps", "alpha", "beta", "eps", "eps_demo",
                      "lambda_grad"):
             if getattr(self, name) < 0:
@@ -76,8 +78,8 @@ class DDPGfDAgent(OffPolicyAgent):
                                            weight_decay=cfg.weight_decay)
         self.update_normalisers(episodes)  # the demos count; restored from the checkpoint on resume
 
-    def observe(self, episodes: Episodes) -> None:
-        """New episodes enter at the highest priority seen so far."""
+    def observe(self, episodes: Episodes, worker: int = 0) -> None:
+        """New episodes enter at the highest priority seen so far (one replay: workers=1)."""
         b, t = episodes.actions.shape[:2]
         ring = (self.replay.n_episodes + np.arange(b)) % self.replay.capacity
         super().observe(episodes)

@@ -10,11 +10,12 @@ from torch import Tensor, nn
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
-def mlp(inp: int, out: int, hidden: tuple[int, ...], act: type[nn.Module] = nn.ReLU) -> nn.Sequential:
-    """inp -> hidden... -> out, activation between layers, none at the end."""
+def mlp(inp: int, out: int, hidden: tuple[int, ...], act: type[nn.Module] = nn.ReLU,
+        layernorm: bool = False) -> nn.Sequential:
+    """inp -> hidden... -> out, activation between layers (after a LayerNorm if asked), none at the end."""
     layers: list[nn.Module] = []
     for h in hidden:
-        layers += [nn.Linear(inp, h), act()]
+        layers += [nn.Linear(inp, h), *([nn.LayerNorm(h)] if layernorm else []), act()]
         inp = h
     layers.append(nn.Linear(inp, out))
     return nn.Sequential(*layers)
@@ -49,15 +50,28 @@ class SquashedGaussianActor(nn.Module):
 
 
 class Critics(nn.Module):
-    """n independent Q networks. x (B, X), a (B, A) -> (n, B)."""
+    """n independent Q networks (LayerNorm in their hidden layers if asked). x (B, X), a (B, A) -> (n, B)."""
 
-    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...], n: int) -> None:
+    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...], n: int, layernorm: bool = False) -> None:
         super().__init__()
-        self.qs = nn.ModuleList(mlp(inp + act_dim, 1, hidden) for _ in range(n))
+        self.qs = nn.ModuleList(mlp(inp + act_dim, 1, hidden, layernorm=layernorm) for _ in range(n))
 
     def forward(self, x: Tensor, a: Tensor) -> Tensor:
         xa = torch.cat([x, a], dim=-1)
         return torch.stack([q(xa).squeeze(-1) for q in self.qs])
+
+
+@torch.no_grad()
+def xavier_init(module: nn.Module) -> None:
+    """Xavier-uniform weights and zero biases in every linear layer (openai/baselines' initialiser)."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.xavier_uniform_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
+INITS = {"torch": lambda module: None, "xavier": xavier_init}
+"""Weight initialisers by name; `torch` keeps PyTorch's default (Kaiming-uniform weights and biases)."""
 
 
 @torch.no_grad()

@@ -15,13 +15,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.nets import ACTIVATIONS
+from agents.nets import ACTIVATIONS, INITS
 from agents.rules import RULES, Nets
 from testbed.collect import Collector
 from testbed.config import require_positive
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
-from testbed.replay import EpisodeReplay, HerConfig
+from testbed.replay import EpisodeReplay, HerConfig, WorkerReplays
 from testbed.tasks import Task
 from testbed.types import Batch, Budget, Episodes, EpochStats, Obs
 
@@ -45,7 +45,10 @@ class OffPolicyConfig:
     gamma: float = 0.0
     """discount; 0 = 1 - 1/horizon"""
     polyak: float = 0.95
-    """target <- polyak * target + (1 - polyak) * online, once per cycle"""
+    """target <- polyak * target + (1 - polyak) * online, once per cycle (or every polyak_every updates)"""
+    polyak_every: int = 0
+    """move the targets after every this many updates instead of once per cycle (0: per cycle, baselines;
+    1 with polyak 0.95: SB3/rl-zoo's tau 0.05 per gradient step)"""
     lr_actor: float = 1e-3
     """Adam learning rate of the actor"""
     lr_critic: float = 1e-3
@@ -67,7 +70,8 @@ class OffPolicyConfig:
     clip_norm: float = 5.0
     """normalised inputs are clipped to +-clip_norm"""
     clip_target: bool = True
-    """clip TD targets to the range the rewards allow, e.g. [-1/(1-gamma), 0] for sparse tasks"""
+    """clip TD targets to the range the rewards allow, e.g. [-1/(1-gamma), 0] for sparse tasks (DDPG/TD3;
+    SAC's soft targets carry the entropy bonus, which the reward range does not bound, so they are not clipped)"""
     policy_delay: int = 2
     """TD3: actor and target updates every policy_delay critic steps"""
     target_noise: float = 0.2
@@ -76,17 +80,39 @@ class OffPolicyConfig:
     """TD3: clip of that noise"""
     init_alpha: float = 0.1
     """SAC: initial entropy temperature (tuned towards entropy -|A| afterwards)"""
+    n_critics: int = 0
+    """critics: 0 = the algorithm's own (DDPG 1, TD3/SAC 2); more makes a REDQ-style ensemble (TD3/SAC)"""
+    min_over: int = 0
+    """TD3/SAC: the target takes the minimum over this many randomly drawn critics (REDQ: 2); 0 = over all"""
+    critic_layernorm: bool = False
+    """LayerNorm in the critics' hidden layers (REDQ/RLPD-style critics stay stable at high update ratios)"""
     critic_warmup: int = 0
     """cycles at the start in which only the critic learns: after --init-from, a random critic then
     cannot undo the pretrained actor"""
+    workers: int = 1
+    """emulated openai/baselines workers: every cycle each worker collects one rollout of n_envs envs into
+    its own replay, and every update draws batch_size transitions from each worker's replay (batch_size x
+    workers in all), as N MPI workers averaging their gradients do; targets still move once per cycle"""
+    init: str = "torch"
+    """weight init: torch (PyTorch's default) or xavier (Xavier-uniform weights, zero biases, as baselines)"""
+    same_params: bool = False
+    """take the actor's gradient from the critic before the critic's step (baselines computes both losses
+    from the same parameters); else from the critic just updated"""
+    norm_goals: str = "stored"
+    """what feeds the normalisers: stored (every stored observation, every desired and achieved goal) or
+    her (a HER-sampled batch of each new rollout's transitions, as baselines)"""
 
     def __post_init__(self) -> None:
         HerConfig(self.her, self.her_k)  # validates
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
-        require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay")
-        if self.n_cycles < 0 or self.critic_warmup < 0:
-            raise ValueError("n_cycles and critic_warmup must be >= 0")
+        require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay",
+                         "workers")
+        for name, valid in (("init", INITS), ("norm_goals", ("stored", "her"))):
+            if getattr(self, name) not in valid:
+                raise ValueError(f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}")
+        if min(self.n_cycles, self.critic_warmup, self.n_critics, self.min_over, self.polyak_every) < 0:
+            raise ValueError("n_cycles, critic_warmup, n_critics, min_over and polyak_every must be >= 0")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError("gamma must be in [0, 1)")
         if not 0.0 <= self.polyak <= 1.0:
@@ -106,18 +132,22 @@ class OffPolicyAgent:
         self.gamma = cfg.gamma or 1.0 - 1.0 / task.horizon
         self.n_cycles = cfg.n_cycles or (10 if task.name.startswith("FetchReach") else 50)
         lo, hi = task.reward_range
-        self.target_range = (lo / (1 - self.gamma), hi / (1 - self.gamma)) if cfg.clip_target else (-np.inf, np.inf)
+        bounded = cfg.clip_target and self.rule.bounded_targets  # SAC's soft targets are not: never clipped
+        self.target_range = (lo / (1 - self.gamma), hi / (1 - self.gamma)) if bounded else (-np.inf, np.inf)
         self.rng = np.random.default_rng([seed, 7])
         self.obs_norm = Normalizer(task.obs_dim, cfg.clip_norm)
         self.goal_norm = Normalizer(task.goal_dim, cfg.clip_norm)
         inp = task.obs_dim + task.goal_dim
         hidden = (cfg.hidden,) * cfg.layers
         self.nets: Nets = self.rule.make_nets(inp, task.act_dim, hidden, cfg)
+        INITS[cfg.init](self.nets)
         self.targets: Nets = copy.deepcopy(self.nets)
         self.actor_opt = torch.optim.Adam(self.nets.actor.parameters(), lr=cfg.lr_actor)
         self.critic_opt = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.lr_critic)
         self.extra_opt = self.rule.make_extra_opt(self.nets, cfg)
-        self.replay = EpisodeReplay(cfg.buffer_size, task.horizon, task.obs_dim, task.goal_dim, task.act_dim)
+        dims = self.replay_dims = (task.horizon, task.obs_dim, task.goal_dim, task.act_dim)
+        self.replay = EpisodeReplay(cfg.buffer_size, *dims) if cfg.workers == 1 else \
+            WorkerReplays(cfg.workers, cfg.buffer_size, *dims)
         self.epoch = 0
         self.updates = 0
 
@@ -141,12 +171,22 @@ class OffPolicyAgent:
         return a.astype(np.float32)
 
     # learning ---------------------------------------------------------------------------------
-    def observe(self, episodes: Episodes) -> None:
-        """Store episodes and update the normalisers with what HER will show the networks."""
-        self.replay.add(episodes)
+    def observe(self, episodes: Episodes, worker: int = 0) -> None:
+        """Store episodes (in `worker`'s replay, when workers are emulated) and update the normalisers."""
+        if isinstance(self.replay, WorkerReplays):
+            self.replay.add(episodes, worker)
+        else:
+            self.replay.add(episodes)
         self.update_normalisers(episodes)
 
     def update_normalisers(self, episodes: Episodes) -> None:
+        if self.cfg.norm_goals == "her":  # baselines: a HER-sampled batch of the new transitions
+            fresh = EpisodeReplay(episodes.n_steps, *self.replay_dims)
+            fresh.add(episodes)
+            b = fresh.sample(episodes.n_steps, self.her, self.task.reward, self.rng)
+            self.obs_norm.update(np.clip(b.obs, -self.cfg.clip_obs, self.cfg.clip_obs))
+            self.goal_norm.update(np.clip(b.goal, -self.cfg.clip_obs, self.cfg.clip_obs))
+            return
         self.obs_norm.update(np.clip(episodes.obs, -self.cfg.clip_obs, self.cfg.clip_obs))
         goals = np.concatenate([episodes.desired.reshape(-1, self.task.goal_dim),
                                 episodes.achieved.reshape(-1, self.task.goal_dim)])
@@ -175,26 +215,33 @@ class OffPolicyAgent:
             return False
         return self.updates % self.rule.delay(self.cfg) == 0
 
-    def actor_step(self, loss: torch.Tensor, extra: Any = None) -> None:
+    def actor_step(self, loss: torch.Tensor, extra: Any = None, grads: tuple[torch.Tensor, ...] | None = None) -> None:
         # gradients for the actor only: autograd skips the critic's weight gradients
         params = list(self.nets.actor.parameters())
-        for p, g in zip(params, torch.autograd.grad(loss, params)):
+        for p, g in zip(params, grads if grads is not None else torch.autograd.grad(loss, params)):
             p.grad = g
         self.actor_opt.step()
         self.rule.after_actor_step(self.nets, self.extra_opt, extra)
 
     def update(self) -> dict[str, float]:
-        """One gradient step on a HER batch; returns losses."""
-        b: Batch = self.replay.sample(self.cfg.batch_size, self.her, self.task.reward, self.rng)
+        """One gradient step on a HER batch (batch_size from every emulated worker); returns losses."""
+        b: Batch = self.replay.sample(self.cfg.batch_size * self.cfg.workers, self.her, self.task.reward, self.rng)
         x, x2, a, r = self.tensors(b)
         y = self.td_target(x2, r, self.gamma)
         q = self.nets.critic(x, a)
         critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
+        actor_due = self.actor_due()
+        if actor_due and self.cfg.same_params:  # the actor's loss through the critic before its step
+            actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
+            actor_grads = torch.autograd.grad(actor_loss, list(self.nets.actor.parameters()))
         self.critic_step(critic_loss)
         losses = {"critic_loss": critic_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item()}
-        if self.actor_due():
-            actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
-            self.actor_step(actor_loss, extra)
+        if actor_due:
+            if self.cfg.same_params:
+                self.actor_step(actor_loss, extra, actor_grads)
+            else:
+                actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
+                self.actor_step(actor_loss, extra)
             losses["actor_loss"] = actor_loss.detach().item()
         return losses
 
@@ -224,15 +271,20 @@ class OffPolicyAgent:
         while not budget.reached(self.epoch, collector.env_steps):
             final_success, returns, sums, counts = [], [], {}, {}
             for _ in range(self.n_cycles):
-                ep = collector.rollout(lambda o: self.act(o, explore=True))
-                self.observe(ep)
-                final_success.append(ep.success[:, -1])
-                returns.append(ep.rewards.sum(1))
+                for worker in range(self.cfg.workers):
+                    ep = collector.rollout(lambda o: self.act(o, explore=True))
+                    self.observe(ep, worker)
+                    final_success.append(ep.success[:, -1])
+                    returns.append(ep.rewards.sum(1))
+                every = self.cfg.polyak_every
                 for _ in range(self.cfg.n_batches):
                     for k, v in self.update().items():
                         sums[k] = sums.get(k, 0.0) + v
                         counts[k] = counts.get(k, 0) + 1
-                self.rule.move_targets(self.nets, self.targets, self.cfg.polyak)
+                    if every and self.updates % every == 0:
+                        self.rule.move_targets(self.nets, self.targets, self.cfg.polyak)
+                if not every:
+                    self.rule.move_targets(self.nets, self.targets, self.cfg.polyak)
             self.epoch += 1
             yield EpochStats(
                 epoch=self.epoch,

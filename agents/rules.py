@@ -12,6 +12,7 @@ import torch
 from torch import Tensor, nn
 
 from agents.nets import ACTIVATIONS, Critics, DeterministicActor, SquashedGaussianActor, polyak_update
+from testbed.errors import UserError
 
 
 class Nets(nn.Module):
@@ -26,6 +27,8 @@ class Nets(nn.Module):
 class Rule(Protocol):
     baselines_noise: bool
     """explore with baselines' Gaussian + uniformly random actions (else the rule's own sampling)"""
+    bounded_targets: bool
+    """TD targets stay within the discounted reward range, so clip_target may clip them there"""
 
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets: ...
     def make_extra_opt(self, nets: Nets, cfg: Any) -> torch.optim.Optimizer | None: ...
@@ -41,11 +44,16 @@ class DDPG:
     """Deterministic actor, one critic, targets for both (Lillicrap et al.; baselines HER)."""
 
     baselines_noise = True
+    bounded_targets = True
     n_critics = 1
+    ensembles = False
+    """takes n_critics > its own number (a REDQ ensemble)"""
 
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
+        if not self.ensembles and cfg.n_critics not in (0, self.n_critics):
+            raise UserError(f"n_critics: DDPG has {self.n_critics} critic; ensembles are for td3_her and sac_her")
         actor = DeterministicActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
-        return Nets(actor, Critics(inp, act_dim, hidden, self.n_critics))
+        return Nets(actor, Critics(inp, act_dim, hidden, n_critics(cfg, self.n_critics), cfg.critic_layernorm))
 
     def make_extra_opt(self, nets: Nets, cfg: Any) -> None:
         return None
@@ -70,29 +78,59 @@ class DDPG:
         polyak_update(targets, nets, polyak)
 
 
+def n_critics(cfg: Any, default: int) -> int:
+    """The critics a rule builds: cfg.n_critics, or the rule's own number when that is 0."""
+    return cfg.n_critics or default
+
+
+def target_min(q: Tensor, cfg: Any) -> Tensor:
+    """The pessimistic value of critics' estimates q (n, B): the minimum over all of them, or, for an
+    ensemble with min_over < n (REDQ), over a random subset of min_over of them. -> (B,)."""
+    n = q.shape[0]
+    if 0 < cfg.min_over < n:
+        q = q[torch.randperm(n)[: cfg.min_over]]
+    return q.min(0).values
+
+
+def actor_value(q: Tensor) -> Tensor:
+    """What the actor climbs, from critics' estimates q (n, B): the first critic of a pair (TD3), the mean
+    of a larger ensemble (REDQ). -> (B,)."""
+    return q[0] if q.shape[0] <= 2 else q.mean(0)
+
+
 class TD3(DDPG):
-    """Twin critics with the minimum in the target, target-action smoothing, delayed actor (Fujimoto et al.)."""
+    """Twin critics with the minimum in the target, target-action smoothing, delayed actor (Fujimoto et al.).
+    With n_critics > 2 an ensemble (REDQ): the target's minimum is over min_over random members."""
 
     n_critics = 2
+    ensembles = True
 
     def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor:
         a2 = targets.actor(x2)
         noise = (torch.randn_like(a2) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
-        return targets.critic(x2, (a2 + noise).clamp(-1.0, 1.0)).min(0).values
+        return target_min(targets.critic(x2, (a2 + noise).clamp(-1.0, 1.0)), cfg)
+
+    def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]:
+        a = nets.actor(x)
+        return -actor_value(nets.critic(x, a)).mean() + cfg.action_l2 * (a**2).mean(), None
 
     def delay(self, cfg: Any) -> int:
         return cfg.policy_delay
 
 
 class SAC:
-    """Squashed-Gaussian actor, twin critics, entropy temperature tuned to -|A| (Haarnoja et al.)."""
+    """Squashed-Gaussian actor, twin critics, entropy temperature tuned to -|A| (Haarnoja et al.). With
+    n_critics > 2 an ensemble (REDQ): min over min_over random members in the target, the mean for the actor."""
 
     baselines_noise = False
+    bounded_targets = False
+    """the entropy bonus -alpha * log pi can lift a soft value above the rewards' range (or below it)"""
 
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
         self.target_entropy = -float(act_dim)
         actor = SquashedGaussianActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
-        return Nets(actor, Critics(inp, act_dim, hidden, 2), log_alpha=torch.log(torch.tensor(cfg.init_alpha)))
+        critics = Critics(inp, act_dim, hidden, n_critics(cfg, 2), cfg.critic_layernorm)
+        return Nets(actor, critics, log_alpha=torch.log(torch.tensor(cfg.init_alpha)))
 
     def make_extra_opt(self, nets: Nets, cfg: Any) -> torch.optim.Optimizer:
         return torch.optim.Adam([nets.log_alpha], lr=cfg.lr_actor)
@@ -102,12 +140,13 @@ class SAC:
 
     def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor:
         a2, logp2 = nets.actor(x2)
-        return targets.critic(x2, a2).min(0).values - nets.log_alpha.exp() * logp2
+        return target_min(targets.critic(x2, a2), cfg) - nets.log_alpha.exp() * logp2
 
     def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]:
         a, logp = nets.actor(x)
         alpha = nets.log_alpha.exp().detach()
-        return (alpha * logp - nets.critic(x, a).min(0).values).mean(), logp.detach()
+        q = nets.critic(x, a)
+        return (alpha * logp - (q.min(0).values if q.shape[0] <= 2 else q.mean(0))).mean(), logp.detach()
 
     def after_actor_step(self, nets: Nets, extra_opt: Any, logp: Tensor) -> None:
         alpha_loss = -(nets.log_alpha * (logp + self.target_entropy)).mean()

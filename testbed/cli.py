@@ -38,25 +38,43 @@ def tasks() -> None:
 @app.command()
 def agents(
     settings: str | None = typer.Option(None, help="list the settings (field=value overrides) of this agent"),
+    task: str | None = typer.Option(None, help="with --settings: the values a run of this task starts from "
+                                    "(the agent's tuned settings for it applied)"),
+    use: str = typer.Option("tuned", "--use", help="with --task: which named set of shipped settings to show"),
 ) -> None:
-    """List the agents with their family, or one agent's settings with defaults."""
+    """List the agents with their family, or one agent's settings with defaults (and, with --task, the
+    shipped settings a run of that task takes unless the command line overrides them)."""
     load_plugins()
     if settings is None:
+        if task is not None:
+            raise UserError("--task needs --settings AGENT")
         table = Table("agent", "family", "what")
         for spec in AGENTS.values():
             table.add_row(spec.name, spec.family, spec.summary)
         console.print(table)
         return
-    from testbed.config import field_docs
+    from testbed import settings as settings_mod
+    from testbed.config import field_docs, to_dict
     from testbed.registry import get_agent
-    from testbed.train import TrainConfig
+    from testbed.train import TrainConfig, resolve
 
-    table = Table("setting", "default", "what", title=f"settings of {settings} (train field=value ...)")
-    for cls in (TrainConfig, get_agent(settings).config_cls):
+    spec = get_agent(settings)
+    values: dict[str, object] = {}
+    shipped: set[str] = set()
+    if task is not None:
+        run = resolve(task, settings, 0, [f"settings={use}"], Budget(epochs=1), Path("unused"))
+        values = {**to_dict(run.train_cfg), **to_dict(run.agent_cfg)}
+        shipped = {o.split("=", 1)[0] for o in run.settings_applied}
+    title = f"settings of {settings}" + (f" on {task} (settings={use}; * = shipped for this task)" if task else "")
+    table = Table("setting", "value" if task else "default", "what", title=f"{title} (train field=value ...)")
+    for cls in (TrainConfig, spec.config_cls):
         docs = field_docs(cls)
         for f in dataclasses.fields(cls):
-            table.add_row(f.name, repr(f.default), docs.get(f.name, ""))
+            value = repr(values[f.name]) if task else repr(f.default)
+            table.add_row(f.name + (" *" if f.name in shipped else ""), value, docs.get(f.name, ""))
     console.print(table)
+    console.print(f"named sets (settings=NAME): {', '.join(settings_mod.names(spec.settings_file))}; "
+                  f"default {settings_mod.DEFAULT}")
 
 
 class _Progress:

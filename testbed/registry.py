@@ -10,6 +10,7 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any
 
 from testbed.errors import UserError
@@ -29,6 +30,8 @@ class AgentSpec:
     """which tasks the agent can learn; by default the goal tasks (dm-control tasks have no goals)"""
     needs_states: bool = False
     """the agent acts on MuJoCo states: the collector records them and passes them as obs["state"]"""
+    settings_file: Path | None = None
+    """the agent's tuned settings per task (TOML, testbed/settings.py), or None"""
 
 
 AGENTS: dict[str, AgentSpec] = {}

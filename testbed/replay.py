@@ -147,3 +147,52 @@ class EpisodeReplay:
         self.desired[:s] = state["desired"]
         self.actions[:s] = state["actions"]
         self.n_episodes = int(state["n_episodes"])
+
+
+class WorkerReplays:
+    """One replay per emulated openai/baselines worker: a worker's episodes go to its own replay, and every
+    update draws `n / workers` transitions from each, as N MPI workers that each sample their own buffer
+    and average their gradients (the mean loss over the joined batch). Same surface as EpisodeReplay's
+    add / sample / size / state_dict; `add(episodes, worker)` says whose episodes they are."""
+
+    def __init__(self, workers: int, capacity_steps: int, horizon: int, obs_dim: int, goal_dim: int,
+                 act_dim: int) -> None:
+        self.parts = [EpisodeReplay(capacity_steps, horizon, obs_dim, goal_dim, act_dim) for _ in range(workers)]
+        self.horizon = horizon
+
+    @property
+    def size(self) -> int:
+        return sum(p.size for p in self.parts)
+
+    @property
+    def n_transitions(self) -> int:
+        return sum(p.n_transitions for p in self.parts)
+
+    @property
+    def n_episodes(self) -> int:
+        return sum(p.n_episodes for p in self.parts)
+
+    def add(self, episodes: Episodes, worker: int = 0) -> None:
+        self.parts[worker].add(episodes)
+
+    def sample(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator) -> Batch:
+        """n transitions, n / workers from every worker's replay (n must divide evenly)."""
+        per, rest = divmod(n, len(self.parts))
+        if rest:
+            raise ValueError(f"a batch of {n} does not split evenly over {len(self.parts)} workers")
+        batches = [p.sample(per, her, reward_fn, rng) for p in self.parts]
+        return Batch(*(np.concatenate(cols) for cols in zip(*batches)))
+
+    def all_episodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, achieved, desired, actions) of every held episode, workers in turn."""
+        held = [p.all_episodes() for p in self.parts]
+        return tuple(np.concatenate(cols) for cols in zip(*held))  # type: ignore[return-value]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"workers": [p.state_dict() for p in self.parts]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if len(state.get("workers", ())) != len(self.parts):
+            raise ValueError("replay state holds another number of workers than this run")
+        for p, s in zip(self.parts, state["workers"]):
+            p.load_state_dict(s)

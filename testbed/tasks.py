@@ -39,11 +39,30 @@ def _quat_mul(q: np.ndarray, r: np.ndarray) -> np.ndarray:
     )
 
 
-def hand_distances(achieved: np.ndarray, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Position (m) and rotation (rad) distance of object poses. achieved, desired: (..., 7) = xyz + quat."""
+def _free_z(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray:
+    """quat_a with its z Euler angle (xyz convention) replaced by quat_b's: the Pen's goal ignores the spin
+    about the pen's axis. (..., 4) x (..., 4) -> (..., 4)."""
+    from gymnasium_robotics.utils import rotations
+
+    euler_a, euler_b = rotations.quat2euler(quat_a), rotations.quat2euler(quat_b)
+    euler_a[..., 2] = euler_b[..., 2]
+    return rotations.euler2quat(euler_a)
+
+
+def hand_distances(achieved: np.ndarray, desired: np.ndarray, ignore_position: bool = False,
+                   ignore_z_rotation: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Position (m) and rotation (rad) distance of object poses. achieved, desired: (..., 7) = xyz + quat.
+
+    ignore_position: the position distance is 0 (the Rotate tasks); ignore_z_rotation: the z Euler angle
+    does not count (the Pen tasks)."""
     d_pos = np.linalg.norm(achieved[..., :3] - desired[..., :3], axis=-1)
+    if ignore_position:
+        d_pos = np.zeros_like(d_pos)
+    quat_a = achieved[..., 3:]
+    if ignore_z_rotation:
+        quat_a = _free_z(quat_a, desired[..., 3:])
     conj = desired[..., 3:] * np.array([1.0, -1.0, -1.0, -1.0])
-    diff = _quat_mul(achieved[..., 3:], conj)
+    diff = _quat_mul(quat_a, conj)
     d_rot = 2.0 * np.arccos(np.clip(diff[..., 0], -1.0, 1.0))
     return d_pos, d_rot
 
@@ -72,16 +91,29 @@ class Task:
     """where the gripper's position sits inside `observation`, on tasks where it must reach an object first"""
     grasps: bool = False
     """the gripper can close on the object (PickAndPlace); on Push and Slide it is blocked and can only push"""
+    pose_goal: bool = False
+    """the goal is an object pose, xyz + quaternion (the Hand manipulation tasks); else goal positions whose
+    Euclidean distance counts (Fetch, HandReach's five fingertips)"""
+    ignore_position: bool = False
+    """a pose goal whose position does not count (the Rotate tasks)"""
+    ignore_z_rotation: bool = False
+    """a pose goal whose z Euler angle does not count (the Pen tasks)"""
 
     def success(self, achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
         """1.0 where the goal is reached. (..., goal_dim) x (..., goal_dim) -> (...) float32."""
         self._require_goals()
-        if self.family == "hand":
-            d_pos, d_rot = hand_distances(achieved, desired)
+        if self.pose_goal:
+            d_pos, d_rot = self.pose_distances(achieved, desired)
             ok = (d_pos < self.distance_threshold) & (d_rot < self.rotation_threshold)
+        elif self.family == "hand":  # HandReach: strictly below the threshold, as the env has it
+            ok = fetch_distance(achieved, desired) < self.distance_threshold
         else:
             ok = fetch_distance(achieved, desired) <= self.distance_threshold
         return ok.astype(np.float32)
+
+    def pose_distances(self, achieved: np.ndarray, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(d_pos, d_rot) of pose goals as this task counts them. (..., 7) x (..., 7) -> (...), (...)."""
+        return hand_distances(achieved, desired, self.ignore_position, self.ignore_z_rotation)
 
     def reward(self, achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
         """The env's reward for a batch. (B, goal_dim) x (B, goal_dim) -> (B,) float32."""
@@ -90,8 +122,8 @@ class Task:
         desired = np.asarray(desired, dtype=np.float64)
         if self.reward_type == "sparse":
             return self.success(achieved, desired) - 1.0
-        if self.family == "hand":
-            d_pos, d_rot = hand_distances(achieved, desired)
+        if self.pose_goal:
+            d_pos, d_rot = self.pose_distances(achieved, desired)
             return (-(10.0 * d_pos + d_rot)).astype(np.float32)
         return (-fetch_distance(achieved, desired)).astype(np.float32)
 
@@ -148,7 +180,8 @@ def _fetch(name: str, base: str, obs_dim: int, grasps: bool = False) -> list[Tas
     ]
 
 
-def _hand(name: str) -> list[Task]:
+def _hand(name: str, ignore_position: bool = False, pen: bool = False) -> list[Task]:
+    """A Shadow Hand manipulation task (Block, Egg, Pen): reach an object pose, xyz + quaternion."""
     return [
         Task(
             name=name + suffix,
@@ -160,9 +193,22 @@ def _hand(name: str) -> list[Task]:
             goal_dim=7,
             act_dim=20,
             achieved_slice=(54, 61),
-            distance_threshold=0.01,
+            distance_threshold=0.05 if pen else 0.01,
             rotation_threshold=0.1,
+            pose_goal=True,
+            ignore_position=ignore_position,
+            ignore_z_rotation=pen,
         )
+        for suffix in ("", "-dense")
+    ]
+
+
+def _hand_reach() -> list[Task]:
+    """HandReach: put the five fingertips on goal positions (15 = 5 x xyz), within 1 cm in all."""
+    return [
+        Task(name="HandReach" + suffix, env_id=f"HandReach{'Dense' if suffix else ''}-v3", family="hand",
+             reward_type="dense" if suffix else "sparse", horizon=50, obs_dim=63, goal_dim=15, act_dim=20,
+             achieved_slice=(48, 63), distance_threshold=0.01)
         for suffix in ("", "-dense")
     ]
 
@@ -184,8 +230,15 @@ TASKS: dict[str, Task] = {
         *_fetch("FetchPush", "FetchPush", 25),
         *_fetch("FetchSlide", "FetchSlide", 25),
         *_fetch("FetchPickAndPlace", "FetchPickAndPlace", 25, grasps=True),
-        *_hand("HandManipulateBlock"),
+        *_hand_reach(),
+        *_hand("HandManipulateBlock"),  # gymnasium-robotics' alias of HandManipulateBlockFull
+        *_hand("HandManipulateBlockRotateZ", ignore_position=True),
+        *_hand("HandManipulateBlockRotateParallel", ignore_position=True),
+        *_hand("HandManipulateBlockRotateXYZ", ignore_position=True),
         *_hand("HandManipulateEgg"),
+        *_hand("HandManipulateEggRotate", ignore_position=True),
+        *_hand("HandManipulatePen", pen=True),
+        *_hand("HandManipulatePenRotate", ignore_position=True, pen=True),
         # 0.1 s control (10 physics steps per action); cart-pole episodes 40 steps = 4 s (PILCO's
         # trials: 2.5-4 s; dm-control's 1 m pole takes about 2 s to swing up, so 4 s leave 2 s of
         # holding it before the final-step success check); pendulum 50 steps = 5 s. Rewards are dm-control's, in [0, 1]:

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from testbed import runs
+from testbed import settings as settings_mod
 from testbed.collect import Collector
 from testbed.config import build, split_overrides, to_dict
 from testbed.errors import UserError
@@ -64,6 +65,10 @@ class Run:
     run_dir: Path
     init_from: str | None = None
     """the run directory whose policy this run starts from (--init-from), if any"""
+    settings: str = settings_mod.NONE
+    """the named set of shipped settings applied under the command line's overrides"""
+    settings_applied: tuple[str, ...] = ()
+    """the `field=value` pairs that set gave this task (the command line may have overridden some)"""
 
     def config(self) -> dict[str, Any]:
         return {
@@ -74,6 +79,8 @@ class Run:
             "train": to_dict(self.train_cfg),
             "agent_config": to_dict(self.agent_cfg),
             "init_from": self.init_from,
+            "settings": self.settings,
+            "settings_applied": list(self.settings_applied),
         }
 
 
@@ -87,9 +94,12 @@ def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], bu
     for label, value in (("epochs", budget.epochs), ("steps", budget.env_steps)):
         if value is not None and value < 1:
             raise UserError(f"--{label} must be >= 1, got {value}")
-    parts = split_overrides(overrides, {"train": TrainConfig, "agent": spec.config_cls})
+    choice, overrides = settings_mod.split_choice(overrides)
+    shipped = settings_mod.as_overrides(settings_mod.pick(spec.settings_file, task.name, choice))
+    parts = split_overrides(shipped + overrides, {"train": TrainConfig, "agent": spec.config_cls})
     return Run(task, spec, seed, build(TrainConfig, parts["train"], "train"),
-               build(spec.config_cls, parts["agent"], agent_name), budget, run_dir)
+               build(spec.config_cls, parts["agent"], agent_name), budget, run_dir,
+               settings=choice, settings_applied=tuple(shipped))
 
 
 def from_run_dir(run_dir: Path) -> Run:
@@ -99,7 +109,8 @@ def from_run_dir(run_dir: Path) -> Run:
         spec = get_agent(cfg["agent"])
         return Run(get_task(cfg["task"]), spec, int(cfg["seed"]), build(TrainConfig, cfg["train"], "train"),
                    build(spec.config_cls, cfg["agent_config"], cfg["agent"]),
-                   Budget(cfg["budget"]["epochs"], cfg["budget"]["env_steps"]), run_dir, cfg.get("init_from"))
+                   Budget(cfg["budget"]["epochs"], cfg["budget"]["env_steps"]), run_dir, cfg.get("init_from"),
+                   cfg.get("settings", settings_mod.NONE), tuple(cfg.get("settings_applied", ())))
     except KeyError as e:
         raise UserError(f"{run_dir}/config.json lacks {e}; it was not written by this testbed") from None
 

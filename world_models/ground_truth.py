@@ -91,8 +91,8 @@ class MujocoModel:
     """its observations are simulator states (S,), not the task's flat observation"""
 
     def __init__(self, task: Task, cfg: MujocoModelConfig | None = None, seed: int = 0) -> None:
-        if task.family not in ("fetch", "hand"):
-            raise UserError(f"the mujoco model supports the Fetch and Hand tasks, not {task.name!r}")
+        if task.family not in ("fetch", "hand") or (task.family == "hand" and not task.pose_goal):
+            raise UserError(f"the mujoco model supports the Fetch and Hand manipulation tasks, not {task.name!r}")
         self.task, self.cfg = task, cfg or MujocoModelConfig()
         self.env = make_gym_env(task.env_id).unwrapped  # its model carries the env's setup (mocap welds)
         m = self.model = self.env.model

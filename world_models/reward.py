@@ -23,9 +23,17 @@ def _quat_mul(q: Tensor, r: Tensor) -> Tensor:
     ], dim=-1)
 
 
-def hand_distances(achieved: Tensor, desired: Tensor) -> tuple[Tensor, Tensor]:
-    """Position (m) and rotation (rad) distances of object poses xyz + quat. (..., 7) x (..., 7) -> (...), (...)."""
+def hand_distances(achieved: Tensor, desired: Tensor, task: Task | None = None) -> tuple[Tensor, Tensor]:
+    """Position (m) and rotation (rad) distances of object poses xyz + quat, as `task` counts them (the
+    Rotate tasks ignore the position, the Pen tasks the z Euler angle). (..., 7) x (..., 7) -> (...), (...)."""
+    if task is not None and task.ignore_z_rotation:  # Euler round trips: numpy's, no gradient needed here
+        d_pos, d_rot = task.pose_distances(achieved.detach().cpu().double().numpy(),
+                                           desired.detach().cpu().double().numpy())
+        return (torch.as_tensor(d_pos, dtype=achieved.dtype, device=achieved.device),
+                torch.as_tensor(d_rot, dtype=achieved.dtype, device=achieved.device))
     d_pos = torch.linalg.vector_norm(achieved[..., :3] - desired[..., :3], dim=-1)
+    if task is not None and task.ignore_position:
+        d_pos = torch.zeros_like(d_pos)
     conj = desired[..., 3:] * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=desired.dtype)
     w = _quat_mul(achieved[..., 3:], conj)[..., 0]
     return d_pos, 2.0 * torch.arccos(w.clamp(-1.0, 1.0))
@@ -42,8 +50,8 @@ def require_goals(task: Task) -> None:
 def goal_distance(task: Task, achieved: Tensor, desired: Tensor) -> Tensor:
     """What the dense reward negates: Fetch the Euclidean distance, Hand 10 * d_pos + d_rot. -> (...)."""
     require_goals(task)
-    if task.family == "hand":
-        d_pos, d_rot = hand_distances(achieved, desired)
+    if task.pose_goal:
+        d_pos, d_rot = hand_distances(achieved, desired, task)
         return 10.0 * d_pos + d_rot
     return torch.linalg.vector_norm(achieved - desired, dim=-1)
 
@@ -51,9 +59,11 @@ def goal_distance(task: Task, achieved: Tensor, desired: Tensor) -> Tensor:
 def success(task: Task, achieved: Tensor, desired: Tensor) -> Tensor:
     """1.0 where the goal is reached, as Task.success. -> (...) in achieved's dtype."""
     require_goals(task)
-    if task.family == "hand":
-        d_pos, d_rot = hand_distances(achieved, desired)
+    if task.pose_goal:
+        d_pos, d_rot = hand_distances(achieved, desired, task)
         ok = (d_pos < task.distance_threshold) & (d_rot < task.rotation_threshold)
+    elif task.family == "hand":
+        ok = torch.linalg.vector_norm(achieved - desired, dim=-1) < task.distance_threshold
     else:
         ok = torch.linalg.vector_norm(achieved - desired, dim=-1) <= task.distance_threshold
     return ok.to(achieved.dtype)

@@ -1,0 +1,139 @@
+"""Issue 9's options of the off-policy agents: worker emulation, baselines' deviations, REDQ critics, SAC targets."""
+
+import numpy as np
+import pytest
+import torch
+
+from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.rules import target_min
+from testbed.collect import Collector
+from testbed.errors import UserError
+from testbed.replay import EpisodeReplay, HerConfig, WorkerReplays
+from testbed.tasks import TASKS
+from testbed.types import Budget, Episodes
+
+REACH = TASKS["FetchReach"]
+
+
+def _episodes(task, b, rng, tag=0.0):
+    t = task.horizon
+    obs = rng.normal(size=(b, t + 1, task.obs_dim)).astype(np.float32)
+    obs[..., 0] = tag  # says which worker stored it
+    return Episodes(obs=obs, achieved=rng.normal(0, 0.05, (b, t + 1, task.goal_dim)).astype(np.float32),
+                    desired=rng.normal(0, 0.05, (b, t, task.goal_dim)).astype(np.float32),
+                    actions=rng.uniform(-1, 1, (b, t, task.act_dim)).astype(np.float32),
+                    rewards=np.zeros((b, t), np.float32), success=np.zeros((b, t), np.float32), seeds=np.arange(b))
+
+
+def test_future_goals_are_uniform_over_the_later_steps():
+    """HER future: for a transition at step t the goal is the achieved goal of a step uniform over [t+1, T]
+    (a chi-square test at the 0.1% level, for several t)."""
+    rng = np.random.default_rng(0)
+    replay = EpisodeReplay(1000, REACH.horizon, REACH.obs_dim, REACH.goal_dim, REACH.act_dim)
+    ep = _episodes(REACH, 1, rng)
+    ep.achieved[0, :, 0] = np.arange(REACH.horizon + 1)
+    replay.add(ep)
+    horizon = REACH.horizon
+    for t in (0, 17, 40, 48):
+        n = 20_000
+        b = replay.gather(np.zeros(n, np.int64), np.full(n, t), HerConfig("future", 1e9), REACH.reward, rng)
+        steps = b.goal[:, 0].astype(int)
+        counts = np.bincount(steps - (t + 1), minlength=horizon - t)
+        assert steps.min() >= t + 1 and steps.max() <= horizon and len(counts) == horizon - t
+        expected = n / (horizon - t)
+        chi2 = ((counts - expected) ** 2 / expected).sum()
+        k = horizon - t - 1  # degrees of freedom; the 99.9% quantile by Wilson-Hilferty (z = 3.09)
+        quantile = k * (1 - 2 / (9 * k) + 3.09 * np.sqrt(2 / (9 * k))) ** 3
+        assert chi2 < quantile, (t, chi2, quantile)
+
+
+def test_worker_replays_draw_equally_from_every_worker():
+    rng = np.random.default_rng(1)
+    replays = WorkerReplays(4, 10_000, REACH.horizon, REACH.obs_dim, REACH.goal_dim, REACH.act_dim)
+    for w in range(4):
+        replays.add(_episodes(REACH, 2 + w, rng, tag=w), w)  # unequal fills: strata, not a pooled draw
+    b = replays.sample(4 * 256, HerConfig(), REACH.reward, rng)
+    np.testing.assert_array_equal(np.bincount(b.obs[:, 0].astype(int)), [256] * 4)
+    with pytest.raises(ValueError, match="split evenly"):
+        replays.sample(1001, HerConfig(), REACH.reward, rng)
+    other = WorkerReplays(4, 10_000, REACH.horizon, REACH.obs_dim, REACH.goal_dim, REACH.act_dim)
+    other.load_state_dict(replays.state_dict())
+    assert [p.size for p in other.parts] == [2, 3, 4, 5]
+
+
+def test_emulated_workers_collect_a_rollout_each_per_cycle_and_batch_256_each():
+    agent = OffPolicyAgent(REACH, OffPolicyConfig(workers=3, n_cycles=2, n_batches=1, batch_size=8), "ddpg")
+    seen = []
+    sample = agent.replay.sample
+    agent.replay.sample = lambda n, *a: seen.append(n) or sample(n, *a)
+    with Collector(REACH, 2, 0, seed=0) as c:
+        stats = next(agent.learn(c, Budget(epochs=1)))
+    assert stats.env_steps == 2 * 3 * 2 * REACH.horizon  # cycles x workers x envs x T
+    assert [p.n_episodes for p in agent.replay.parts] == [4, 4, 4] and seen == [24, 24]
+
+
+def test_xavier_init_zeroes_biases():
+    agent = OffPolicyAgent(REACH, OffPolicyConfig(init="xavier"), "ddpg")
+    linears = [m for m in agent.nets.modules() if isinstance(m, torch.nn.Linear)]
+    assert linears and all(float(m.bias.detach().abs().max()) == 0.0 for m in linears)
+    fan = linears[1].weight.shape
+    bound = float(np.sqrt(6.0 / sum(fan)))
+    assert float(linears[1].weight.detach().abs().max()) <= bound
+
+
+def _actor_after_one_update(same_params: bool, lr_critic: float) -> torch.Tensor:
+    torch.manual_seed(0)
+    agent = OffPolicyAgent(REACH, OffPolicyConfig(same_params=same_params, lr_critic=lr_critic, batch_size=64), "ddpg",
+                           seed=0)
+    agent.observe(_episodes(REACH, 4, np.random.default_rng(2)))
+    agent.update()
+    return torch.cat([p.detach().flatten() for p in agent.nets.actor.parameters()])
+
+
+def test_same_params_takes_the_actor_gradient_before_the_critic_step():
+    """With same_params the actor's step does not see the critic's step: it is the same whatever lr_critic."""
+    assert torch.equal(_actor_after_one_update(True, 1e-3), _actor_after_one_update(True, 1.0))
+    assert not torch.equal(_actor_after_one_update(False, 1e-3), _actor_after_one_update(False, 1.0))
+
+
+def test_her_normaliser_sees_relabelled_goals():
+    rng = np.random.default_rng(3)
+    ep = _episodes(REACH, 2, rng)
+    ep.achieved[...] += 10.0  # achieved goals far from desired ones
+    stored = OffPolicyAgent(REACH, OffPolicyConfig(), "ddpg")
+    her = OffPolicyAgent(REACH, OffPolicyConfig(norm_goals="her"), "ddpg")
+    stored.observe(ep), her.observe(ep)
+    # stored: half desired, half achieved (mean ~5); her: 80% relabelled to achieved goals (mean ~8)
+    assert 4.0 < stored.goal_norm.mean[0] < 6.0 and 7.0 < her.goal_norm.mean[0] < 9.0
+
+
+def test_redq_target_takes_the_min_of_a_random_pair():
+    q = torch.tensor([[0.0, 5.0], [1.0, 6.0], [2.0, 7.0], [3.0, 8.0], [4.0, 9.0]])  # (n=5, B=2)
+
+    class Cfg:
+        min_over = 2
+
+    mins = {tuple(target_min(q, Cfg).tolist()) for _ in range(200)}
+    assert mins <= {(float(i), float(i) + 5) for i in range(4)} and len(mins) > 1  # never member 4, varies
+    Cfg.min_over = 0
+    assert target_min(q, Cfg).tolist() == [0.0, 5.0]
+
+
+def test_ensembles_build_for_td3_and_sac_but_not_ddpg():
+    for rule in ("td3", "sac"):
+        agent = OffPolicyAgent(REACH, OffPolicyConfig(n_critics=5, min_over=2, critic_layernorm=True), rule)
+        assert len(agent.nets.critic.qs) == 5
+        assert any(isinstance(m, torch.nn.LayerNorm) for m in agent.nets.critic.modules())
+    with pytest.raises(UserError, match="ensembles are for td3_her and sac_her"):
+        OffPolicyAgent(REACH, OffPolicyConfig(n_critics=3), "ddpg")
+
+
+def test_sac_soft_targets_are_not_clipped_at_zero():
+    """The entropy bonus lifts a soft value above the sparse reward's 0: SAC's targets stay unclipped."""
+    sac = OffPolicyAgent(REACH, OffPolicyConfig(init_alpha=10.0), "sac")
+    ddpg = OffPolicyAgent(REACH, OffPolicyConfig(), "ddpg")
+    assert sac.target_range == (-np.inf, np.inf)
+    np.testing.assert_allclose(ddpg.target_range, (-50.0, 0.0))
+    x2 = torch.zeros(256, REACH.obs_dim + REACH.goal_dim)
+    y = sac.td_target(x2, torch.zeros(256), sac.gamma)
+    assert float(y.mean()) > 0.0  # alpha 10 x entropy of a wide 4-d Gaussian policy

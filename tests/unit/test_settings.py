@@ -1,0 +1,70 @@
+"""Tuned settings shipped as data: named sets per task pattern, under the command line's overrides."""
+
+from pathlib import Path
+
+import pytest
+
+from agents.offpolicy import OffPolicyConfig
+from testbed import settings
+from testbed.errors import UserError
+from testbed.train import TrainConfig, from_run_dir, resolve
+from testbed.types import Budget
+from tests.helpers import cli
+
+FILE = '''
+[baselines]
+[tuned."Fetch*"]
+n_test = 20
+batch_size = 512
+[tuned.FetchPush]
+batch_size = 1024
+same_params = true
+[fast."*"]
+n_batches = 10
+'''
+
+
+def test_later_narrower_patterns_win(tmp_path):
+    path = tmp_path / "agent.toml"
+    path.write_text(FILE)
+    assert settings.pick(path, "FetchPush") == {"n_test": 20, "batch_size": 1024, "same_params": True}
+    assert settings.pick(path, "FetchSlide") == {"n_test": 20, "batch_size": 512}
+    assert settings.pick(path, "HandReach") == {}
+    assert settings.pick(path, "HandReach", "fast") == {"n_batches": 10}
+    assert settings.pick(path, "FetchPush", "baselines") == settings.pick(path, "FetchPush", "defaults") == {}
+    assert settings.names(path) == ["defaults", "baselines", "tuned", "fast"]
+    with pytest.raises(UserError, match="unknown settings 'nope'; valid: defaults, baselines, tuned, fast"):
+        settings.pick(path, "FetchPush", "nope")
+    path.write_text("[tuned\nx=")
+    with pytest.raises(UserError, match="malformed"):
+        settings.load(path)
+    assert settings.as_overrides({"same_params": True, "lr": 0.5}) == ["same_params=true", "lr=0.5"]
+
+
+def test_baselines_is_the_config_defaults_bit_for_bit():
+    run = resolve("FetchPush", "ddpg_her", 0, ["settings=baselines"], Budget(epochs=1), Path("unused"))
+    assert run.agent_cfg == OffPolicyConfig() and run.train_cfg == TrainConfig() and run.settings_applied == ()
+
+
+def test_shipped_sets_apply_under_the_command_line(tmp_path):
+    run = resolve("FetchPush", "ddpg_her", 0, ["settings=workers8", "batch_size=64"], Budget(epochs=1),
+                  tmp_path / "r")
+    assert run.agent_cfg.workers == 8 and run.agent_cfg.batch_size == 64
+    assert "workers=8" in run.settings_applied
+    run.run_dir.mkdir()
+    from testbed import runs
+
+    runs.write_config(run.run_dir, run.config())
+    again = from_run_dir(run.run_dir)
+    assert again.settings == "workers8" and again.agent_cfg == run.agent_cfg
+    with pytest.raises(UserError, match="unknown settings 'fastest'"):
+        resolve("FetchPush", "ddpg_her", 0, ["settings=fastest"], Budget(epochs=1), Path("unused"))
+
+
+def test_agents_command_shows_a_tasks_values():
+    res = cli("agents", "--settings", "ddpg_her", "--task", "FetchPush", "--use", "workers8")
+    assert res.returncode == 0, res.stderr
+    line = next(ln for ln in res.stdout.splitlines() if "workers *" in ln)
+    assert "8" in line and "named sets (settings=NAME): defaults, baselines" in res.stdout
+    res = cli("agents", "--settings", "ddpg_her", "--task", "FetchPush", "--use", "nope")
+    assert res.returncode == 2 and "unknown settings 'nope'" in res.stderr and "Traceback" not in res.stderr
