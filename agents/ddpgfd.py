@@ -106,8 +106,8 @@ class DDPGfDAgent(OffPolicyAgent):
         x, x2, a, r = self.tensors(batch)
         xn = self._inputs(obs_n, batch.goal)
         y1 = self.td_target(x2, r, self.gamma)
-        yn = self.td_target(xn, torch.from_numpy(ret_n), torch.from_numpy(disc_n))
-        w = torch.from_numpy(importance_weights(self.tree, order, self._held(), cfg.beta))
+        yn = self.td_target(xn, torch.from_numpy(ret_n).to(x.device), torch.from_numpy(disc_n).to(x.device))
+        w = torch.from_numpy(importance_weights(self.tree, order, self._held(), cfg.beta)).to(x.device)
         q = self.nets.critic(x, a)[0]
         td1 = q - y1
         critic_loss = (w * (td1**2 + cfg.n_step_weight * (q - yn) ** 2)).mean()
@@ -125,7 +125,7 @@ class DDPGfDAgent(OffPolicyAgent):
             self.actor_step(actor_loss)
             losses["actor_loss"] = actor_loss.detach().item()
         p = td1.detach() ** 2 + cfg.lambda_grad * grad_sq + cfg.eps
-        p = (p.numpy().astype(np.float64) + cfg.eps_demo * (order < self.n_demo)) ** cfg.alpha
+        p = (p.cpu().numpy().astype(np.float64) + cfg.eps_demo * (order < self.n_demo)) ** cfg.alpha
         self.max_priority = max(self.max_priority, float(p.max()))
         self.tree.set(order, p)
         return losses

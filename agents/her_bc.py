@@ -46,6 +46,8 @@ class HerBCConfig(OffPolicyConfig):
             raise ValueError(f"{type(self).__name__} needs a dataset: --demos ID (see `testbed demos list`)")
         HerConfig(self.demo_her, self.her_k)
         require_positive(self, "demo_batch_size")
+        if self.workers != 1:
+            raise ValueError("her_bc draws its own batch composition: workers must be 1")
         if self.bc_weight < 0 or self.rl_weight < 0:
             raise ValueError("bc_weight and rl_weight must be >= 0")
 
@@ -92,7 +94,7 @@ class HerBCAgent(OffPolicyAgent):
             q_pi = self.nets.critic(x, pi)[0]
             rl_loss = -q_pi.mean() + cfg.action_l2 * (pi**2).mean()
             n = cfg.batch_size
-            keep = torch.ones(cfg.demo_batch_size)
+            keep = torch.ones(cfg.demo_batch_size, device=x.device)
             if cfg.q_filter:
                 with torch.no_grad():
                     keep = (self.nets.critic(x[n:], a[n:])[0] > q_pi[n:]).float()

@@ -120,6 +120,12 @@ class OffPolicyConfig:
         for name in ("random_eps",):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
+        for name in ("noise_eps", "action_l2", "target_noise", "target_noise_clip"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("clip_obs", "clip_norm", "init_alpha", "lr_actor", "lr_critic"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 class OffPolicyAgent:
@@ -150,19 +156,26 @@ class OffPolicyAgent:
             WorkerReplays(cfg.workers, cfg.buffer_size, *dims)
         self.epoch = 0
         self.updates = 0
+        self.device = torch.device("cpu")
+
+    def to_device(self, device: str) -> None:
+        """Put networks and updates on `device` (testbed.train.place decides which); the replay stays on the CPU."""
+        self.device = torch.device(device)
+        self.nets.to(self.device)
+        self.targets.to(self.device)
 
     # acting -----------------------------------------------------------------------------------
     def _inputs(self, obs: np.ndarray, goal: np.ndarray) -> torch.Tensor:
         """Normalised (obs, goal) concatenation. (B, D), (B, G) -> (B, D+G)."""
         o = self.obs_norm(np.clip(obs, -self.cfg.clip_obs, self.cfg.clip_obs))
         g = self.goal_norm(np.clip(goal, -self.cfg.clip_obs, self.cfg.clip_obs))
-        return torch.from_numpy(np.concatenate([o, g], axis=-1))
+        return torch.from_numpy(np.concatenate([o, g], axis=-1)).to(self.device)
 
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
         """Actions (B, A) in [-1, 1] for a batched observation."""
         x = self._inputs(obs["observation"], obs["desired_goal"])
         with torch.no_grad():
-            a = self.rule.act(self.nets, x, explore).numpy()
+            a = self.rule.act(self.nets, x, explore).cpu().numpy()
         if explore and self.rule.baselines_noise:
             a = np.clip(a + self.cfg.noise_eps * self.rng.standard_normal(a.shape), -1.0, 1.0)
             random = self.rng.uniform(-1.0, 1.0, a.shape)
@@ -195,7 +208,7 @@ class OffPolicyAgent:
     def tensors(self, b: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """A batch as network inputs: x (N, X), x2 (N, X), action (N, A), reward (N,)."""
         return (self._inputs(b.obs, b.goal), self._inputs(b.next_obs, b.goal),
-                torch.from_numpy(b.action), torch.from_numpy(b.reward))
+                torch.from_numpy(b.action).to(self.device), torch.from_numpy(b.reward).to(self.device))
 
     def td_target(self, x2: torch.Tensor, reward: torch.Tensor, discount: float | torch.Tensor) -> torch.Tensor:
         """r + discount * V'(x2), clipped to the range the rewards allow. -> (N,)."""

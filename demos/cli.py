@@ -16,6 +16,7 @@ from rich.table import Table
 from demos import dataset as ds
 from demos.experts import scripted_expert
 from testbed.collect import Collector
+from testbed.config import check_seed
 from testbed.errors import UserError
 from testbed.tasks import TASKS, Task, get_task
 from testbed.types import Episodes, Obs
@@ -53,8 +54,9 @@ def collect(
     t = get_task(task)
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
-    if noise < 0:
-        raise UserError(f"--noise must be >= 0, got {noise}")
+    if not noise >= 0 or noise == float("inf"):  # NaN fails >= too
+        raise UserError(f"--noise must be a finite number >= 0, got {noise}")
+    check_seed(seed)
     policy, name = _expert(t, expert)
     dataset_id = dataset_id or ds.default_id(t, name)
     ds.refuse_existing(dataset_id)  # before collecting, not after

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -105,7 +106,7 @@ def train(
     ctx: typer.Context,
     task: str | None = typer.Option(None, help="task name, see `testbed tasks` (e.g. FetchPush, FetchPush-dense)"),
     agent: str | None = typer.Option(None, help="agent name, see `testbed agents`"),
-    seed: int = typer.Option(0, help="random seed"),
+    seed: int | None = typer.Option(None, help="random seed, in [0, 2**32) (default 0)"),
     epochs: int | None = typer.Option(None, help="train this many epochs (default 50 unless --steps)"),
     steps: int | None = typer.Option(None, help="budget of env steps: stop at the first epoch end at or past it"),
     out: Path | None = typer.Option(None, help="run directory (default: a new folder under runs/)"),
@@ -121,7 +122,12 @@ def train(
     from testbed.train import train as run_training
 
     overrides = list(ctx.args) + ([f"demos={demos}"] if demos else [])
+    for label, value in (("epochs", epochs), ("steps", steps)):
+        if value is not None and value < 1:
+            raise UserError(f"--{label} must be >= 1, got {value}")
     if resume is not None:
+        if seed is not None or out is not None:
+            raise UserError("--resume continues the run in its own folder with its own seed; drop --seed and --out")
         run = from_run_dir(resume)
         for label, given, recorded in (("task", task, run.task.name), ("agent", agent, run.spec.name)):
             if given is not None and given != recorded:
@@ -133,6 +139,9 @@ def train(
     else:
         if task is None or agent is None:
             raise UserError("train needs --task and --agent (or --resume DIR)")
+        from testbed.config import check_seed
+
+        seed = check_seed(0 if seed is None else seed)
         budget = Budget(epochs if epochs is not None or steps is not None else 50, steps)
         run_dir = out or runs.default_run_dir(task, agent, seed)
         if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
@@ -212,8 +221,13 @@ INTERRUPTED = 130
 INTERRUPT_HINT = "interrupted; a run continues from its last finished epoch with `testbed train --resume DIR`"
 
 
+def _terminate(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: cleanly, with the resume hint
+
+
 def main() -> None:
     """Entry point: run the app, turning a UserError into one line on stderr and exit code 2."""
+    signal.signal(signal.SIGTERM, _terminate)
     load_plugins()
     for name, sub in SUBCOMMANDS.items():
         app.add_typer(sub, name=name)

@@ -105,7 +105,11 @@ def _worker(task: Task, lo: int, hi: int, raw: dict[str, Any], n: int, n_state: 
     group = _EnvGroup(task, lo, hi, _Shared(task, n, raw=raw, n_state=n_state))
     conn.send("ready")
     while True:
-        cmd, arg = _wait(conn)
+        try:
+            cmd, arg = _wait(conn)
+        except (EOFError, OSError):  # the main process is gone (killed): leave quietly
+            group.close()
+            return
         if cmd == "close":
             group.close()
             conn.send(None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import math
 import textwrap
 import typing
 from typing import Any
@@ -34,11 +35,29 @@ def field_types(cls: type) -> dict[str, Any]:
 
 
 def build(cls: type, values: dict[str, Any], what: str) -> Any:
-    """cls(**values), turning a validation error into a UserError that names `what`."""
+    """cls(**values), turning a validation error into a UserError that names `what`. Every float field must
+    be finite (a NaN passes every < and > check) and every learning rate (`lr*`) positive."""
+    types = field_types(cls)
+    for name, value in values.items():
+        kind = typing.get_origin(types.get(name)) or types.get(name)
+        if kind is float and isinstance(value, int | float) and not math.isfinite(value):
+            raise UserError(f"bad {what} setting: {name} must be a finite number, got {value}")
+        if kind is float and name.startswith("lr") and isinstance(value, int | float) and value <= 0:
+            raise UserError(f"bad {what} setting: {name} must be > 0, got {value}")
+        if kind is not None and kind in (int, float, bool, str) and not isinstance(value, kind) and \
+                not (kind is float and isinstance(value, int) and not isinstance(value, bool)):
+            raise UserError(f"bad {what} setting: {name} must be a {kind.__name__}, got {value!r}")
     try:
         return cls(**values)
     except (ValueError, TypeError) as e:
         raise UserError(f"bad {what} setting: {e}") from None
+
+
+def check_seed(seed: int) -> int:
+    """A seed numpy and torch both take: in [0, 2**32); else a UserError."""
+    if not 0 <= seed < 2**32:
+        raise UserError(f"--seed must be in [0, 2**32), got {seed}")
+    return seed
 
 
 def require_positive(cfg: Any, *names: str) -> None:

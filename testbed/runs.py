@@ -9,12 +9,17 @@ runs/<task>__<agent>__<seed>__<timestamp>/
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import io
 import json
 import os
+import secrets
 import subprocess
 import time
+import zipfile
+from collections.abc import Iterator
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -29,12 +34,38 @@ PACKAGES = ["manipulation-testbed", "torch", "mujoco", "gymnasium", "gymnasium-r
 
 
 def default_run_dir(task: str, agent: str, seed: int, root: str | Path = "runs") -> Path:
+    """runs/<task>__<agent>__<seed>__<timestamp>-<4 hex>: two runs started in the same second differ."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path(root) / f"{task}__{agent}__{seed}__{stamp}"
+    return Path(root) / f"{task}__{agent}__{seed}__{stamp}-{secrets.token_hex(2)}"
+
+
+LOCK = ".lock"
+"""The file in a run folder whose exclusive lock its one writer holds (it names the writer's pid)."""
+
+
+@contextlib.contextmanager
+def hold(run_dir: Path, what: str = "run folder") -> Iterator[None]:
+    """Hold run_dir's exclusive lock for the block; a second writer gets a UserError at once.
+
+    The lock is the kernel's (flock), so it dies with its process: a killed run leaves nothing to clean."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(run_dir / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            raise UserError(f"{what} {run_dir} is being written by another process (pid {holder}); "
+                            "wait for it to finish or stop it") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: two writers never share one
     with open(tmp, "wb") as f:
         f.write(data)
         f.flush()
@@ -62,6 +93,11 @@ def provenance() -> dict[str, Any]:
 
 def write_config(run_dir: Path, config: dict[str, Any]) -> None:
     _atomic_write(run_dir / "config.json", json.dumps({**config, **provenance()}, indent=2).encode())
+
+
+def update_config(run_dir: Path, **fields: Any) -> None:
+    """Replace some top-level fields of config.json (e.g. the budget a resume extends), atomically."""
+    _atomic_write(run_dir / "config.json", json.dumps({**read_config(run_dir), **fields}, indent=2).encode())
 
 
 def read_config(run_dir: Path) -> dict[str, Any]:
@@ -93,8 +129,10 @@ def read_metrics(run_dir: Path) -> list[dict[str, float]]:
 
 
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> None:
-    tmp = run_dir / "checkpoint.pt.tmp"
+    tmp = run_dir / f"checkpoint.pt.{os.getpid()}.tmp"
     torch.save(state, tmp)
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
     os.replace(tmp, run_dir / "checkpoint.pt")
 
 
@@ -104,6 +142,12 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         path = path / "checkpoint.pt"
     if not path.exists():
         raise UserError(f"no checkpoint at {path}")
+    try:  # torch.load does not check the archive's CRCs: a flipped byte would load as a wrong weight
+        bad = zipfile.ZipFile(path).testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        bad = "the archive"
+    if bad is not None:
+        raise UserError(f"checkpoint {path} is corrupt ({bad} fails its checksum); resume from a copy or retrain")
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # torch raises many kinds for a damaged file

@@ -37,9 +37,35 @@ class TrainConfig:
     """torch intra-op threads (0 = one per core). One is the default: with two, updates on 2 cores are only
     ~15% faster, and any other busy process makes OpenMP's spinning threads up to 10x slower"""
 
+    device: str = "auto"
+    """where the agent's networks and updates run: cpu, cuda, or auto (cuda when present and the agent
+    can use it). Replay sampling and envs stay on the CPU"""
+
     def __post_init__(self) -> None:
         if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0:
             raise ValueError("n_envs and n_test must be >= 1, n_workers and torch_threads >= 0")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise ValueError("device=cuda but this machine has no CUDA device (torch.cuda.is_available() is "
+                             "False); use device=cpu or device=auto")
+
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def place(agent: Any, run: Run) -> Any:
+    """Move the agent to the run's device: one decision, made here. device=cuda on an agent without
+    `to_device` is bad input; auto falls back to the CPU for such an agent."""
+    device = run.train_cfg.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() and hasattr(agent, "to_device") else "cpu"
+    if device == "cpu":
+        return agent
+    if not hasattr(agent, "to_device"):
+        raise UserError(f"agent {run.spec.name!r} runs on the CPU only; use device=cpu or device=auto")
+    agent.to_device(device)
+    return agent
 
 
 def evaluate(agent: Any, collector: Collector, n_episodes: int) -> tuple[float, float]:
@@ -116,7 +142,7 @@ def from_run_dir(run_dir: Path) -> Run:
 
 
 def make_agent(run: Run) -> Any:
-    return run.spec.make(run.task, run.agent_cfg, run.seed)
+    return place(run.spec.make(run.task, run.agent_cfg, run.seed), run)
 
 
 OnEpoch = Callable[[dict[str, Any]], None]
@@ -146,8 +172,9 @@ def inherited_overrides(source: Run, target: AgentSpec, given: list[str]) -> lis
 def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> list[dict[str, Any]]:
     """Train until the budget, writing a row and a checkpoint per epoch. Returns the metric rows.
 
-    With resume, continues from run_dir/checkpoint.pt (or from scratch if the run died before its
-    first checkpoint); rows after the checkpoint are dropped, so no epoch is lost or repeated.
+    The run folder's lock is held throughout (a second writer gets a UserError). With resume, continues
+    from run_dir/checkpoint.pt (from scratch only if the run died before its first epoch); rows after the
+    checkpoint are dropped, so no epoch is lost or repeated.
     """
     torch.set_num_threads(run.train_cfg.torch_threads or os.cpu_count() or 1)
     seed_everything(run.seed)
@@ -157,41 +184,70 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
         if not hasattr(agent, "init_policy"):
             raise UserError(f"agent {run.spec.name!r} cannot start from another run (--init-from)")
         agent.init_policy(source.spec.name, state)
-    run.run_dir.mkdir(parents=True, exist_ok=True)
-    collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed,
-                          record_states=run.spec.needs_states)
+    with runs.hold(run.run_dir):
+        checkpoint = _restore(run, agent) if resume else None
+        if not resume and (run.run_dir / "config.json").exists():
+            raise UserError(f"--out {run.run_dir} already holds a run; choose another folder or --resume it")
+        if resume and (run.run_dir / "config.json").exists():  # keep its provenance; record the budget now
+            runs.update_config(run.run_dir, budget=run.config()["budget"])
+        else:
+            runs.write_config(run.run_dir, run.config())
+        collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed,
+                              record_states=run.spec.needs_states)
+        try:
+            return _epochs(run, agent, collector, checkpoint, on_epoch)
+        finally:
+            collector.close()
+
+
+def _restore(run: Run, agent: Any) -> dict[str, Any] | None:
+    """The checkpoint a resumed run continues from, loaded into agent; None if the run died before its
+    first epoch. A missing checkpoint beside finished epochs, or one of another agent or task: UserError."""
+    ckpt_path = run.run_dir / "checkpoint.pt"
+    if not ckpt_path.exists():
+        if runs.read_metrics(run.run_dir):
+            raise UserError(f"--resume {run.run_dir}: metrics.csv holds epochs but checkpoint.pt is missing; "
+                            "resuming would lose them (restore the checkpoint, or start a new run)")
+        return None
+    state = runs.load_checkpoint(ckpt_path)
+    for key, mine in (("task", run.task.name), ("agent_name", run.spec.name)):
+        if state.get(key, mine) != mine:
+            raise UserError(f"--resume {run.run_dir}: its checkpoint is of {key.removesuffix('_name')} "
+                            f"{state[key]!r}, but config.json says {mine!r}")
+    try:
+        agent.load_state_dict(state["agent"])
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        raise UserError(f"--resume {run.run_dir}: its checkpoint does not fit agent {run.spec.name!r} "
+                        f"({type(e).__name__})") from None
+    return state
+
+
+def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, Any] | None,
+            on_epoch: OnEpoch | None) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     wall_before = 0.0
-    ckpt_path = run.run_dir / "checkpoint.pt"
-    if resume and ckpt_path.exists():
-        state = runs.load_checkpoint(ckpt_path)
-        agent.load_state_dict(state["agent"])
-        collector.load_state_dict(state["collector"])
-        torch.set_rng_state(state["torch_rng"])
-        rows, wall_before = state["metrics"], float(state["wall_s"])
+    if checkpoint is not None:
+        collector.load_state_dict(checkpoint["collector"])
+        torch.set_rng_state(checkpoint["torch_rng"])
+        rows, wall_before = checkpoint["metrics"], float(checkpoint["wall_s"])
         runs.write_metrics(run.run_dir, rows)
-    else:
-        runs.write_config(run.run_dir, run.config())
     start = time.perf_counter()
-    try:
-        for stats in agent.learn(collector, run.budget):
-            test_success, test_return = evaluate(agent, collector, run.train_cfg.n_test)
-            wall = wall_before + time.perf_counter() - start
-            row = {
-                "epoch": stats.epoch, "env_steps": stats.env_steps, "wall_s": round(wall, 3),
-                "test_success_rate": test_success, "test_return": test_return,
-                "train_success_rate": stats.train_success_rate, "train_return": stats.train_return,
-                **stats.losses,
-            }
-            rows.append(row)
-            runs.save_checkpoint(run.run_dir, {
-                "format": 1, "task": run.task.name, "agent_name": run.spec.name,
-                "agent": agent.state_dict(), "collector": collector.state_dict(),
-                "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall,
-            })
-            runs.write_metrics(run.run_dir, rows)
-            if on_epoch is not None:
-                on_epoch(row)
-    finally:
-        collector.close()
+    for stats in agent.learn(collector, run.budget):
+        test_success, test_return = evaluate(agent, collector, run.train_cfg.n_test)
+        wall = wall_before + time.perf_counter() - start
+        row = {
+            "epoch": stats.epoch, "env_steps": stats.env_steps, "wall_s": round(wall, 3),
+            "test_success_rate": test_success, "test_return": test_return,
+            "train_success_rate": stats.train_success_rate, "train_return": stats.train_return,
+            **stats.losses,
+        }
+        rows.append(row)
+        runs.save_checkpoint(run.run_dir, {
+            "format": 1, "task": run.task.name, "agent_name": run.spec.name,
+            "agent": agent.state_dict(), "collector": collector.state_dict(),
+            "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall,
+        })
+        runs.write_metrics(run.run_dir, rows)
+        if on_epoch is not None:
+            on_epoch(row)
     return rows

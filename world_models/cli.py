@@ -31,7 +31,7 @@ def model_check(
     from rich.console import Console
     from rich.table import Table
 
-    from testbed.config import build, split_overrides
+    from testbed.config import build, check_seed, split_overrides
     from testbed.tasks import get_task
     from world_models import diagnostics as dg
     from world_models.registry import get_model
@@ -40,6 +40,9 @@ def model_check(
     for name, value in (("--episodes", episodes), ("--test-episodes", test_episodes), ("--horizon", horizon)):
         if value < 1:
             raise UserError(f"{name} must be >= 1, got {value}")
+    check_seed(seed)
+    if seed + 10_000 >= 2**32:
+        raise UserError(f"--seed must be below 2**32 - 10000 (the test data uses seed + 10000), got {seed}")
     if horizon > t.horizon:
         raise UserError(f"--horizon must be <= the task's episode length {t.horizon}, got {horizon}")
     out = out or Path("model_checks") / f"{t.name.replace(':', '_')}__{model}__{seed}"

@@ -137,3 +137,22 @@ def test_sac_soft_targets_are_not_clipped_at_zero():
     x2 = torch.zeros(256, REACH.obs_dim + REACH.goal_dim)
     y = sac.td_target(x2, torch.zeros(256), sac.gamma)
     assert float(y.mean()) > 0.0  # alpha 10 x entropy of a wide 4-d Gaussian policy
+
+
+def test_device_is_one_run_setting_checked_up_front(tmp_path):
+    from pathlib import Path
+
+    from testbed.train import make_agent, resolve
+
+    run = resolve("FetchReach", "ddpg_her", 0, ["device=cpu"], Budget(epochs=1), Path("unused"))
+    agent = make_agent(run)
+    assert agent.device == torch.device("cpu")
+    agent.to_device("cpu")  # the path a GPU takes, on the CPU: networks and batches follow self.device
+    agent.observe(_episodes(REACH, 2, np.random.default_rng(4)))
+    assert "critic_loss" in agent.update()
+    assert resolve("FetchReach", "ddpg_her", 0, [], Budget(epochs=1), Path("unused")).train_cfg.device == "auto"
+    with pytest.raises(UserError, match="device must be one of auto, cpu, cuda"):
+        resolve("FetchReach", "ddpg_her", 0, ["device=tpu"], Budget(epochs=1), Path("unused"))
+    if not torch.cuda.is_available():
+        with pytest.raises(UserError, match="no CUDA device"):
+            resolve("FetchReach", "ddpg_her", 0, ["device=cuda"], Budget(epochs=1), Path("unused"))

@@ -1,0 +1,107 @@
+"""Runs stay whole under concurrent writers, kills, corrupt checkpoints and bad numbers (issue 13)."""
+
+import csv
+import json
+import signal
+import time
+
+import pytest
+
+from tests.cli.test_bad_input import _assert_clean_error
+from tests.helpers import cli, popen
+
+B = ["--task", "FetchReach", "--agent", "ddpg_her", "n_cycles=1", "n_test=1"]
+
+
+def _rows(run_dir):
+    with open(run_dir / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_two_writers_of_one_folder_the_second_gets_one_line(tmp_path):
+    out = tmp_path / "same"
+    first = popen("train", *B, "--epochs", "8", "--seed", "1", "--out", str(out))
+    deadline = time.time() + 120
+    while not (out / "config.json").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    second = cli("train", *B, "--epochs", "1", "--seed", "2", "--out", str(out))
+    _assert_clean_error(second, str(out))
+    resume = cli("train", "--resume", str(out))  # a resume while the first still trains: refused too
+    assert first.wait(timeout=300) == 0
+    if resume.returncode != 0:
+        _assert_clean_error(resume, "another process")
+    config = json.loads((out / "config.json").read_text())
+    assert config["seed"] == 1 and len(_rows(out)) == 8
+    assert not list(out.glob("*.tmp"))
+
+
+def test_resume_without_its_checkpoint_keeps_the_epochs(tmp_path):
+    out = tmp_path / "run"
+    assert cli("train", *B, "--epochs", "2", "--out", str(out)).returncode == 0
+    (out / "checkpoint.pt").unlink()
+    before = (out / "metrics.csv").read_bytes()
+    _assert_clean_error(cli("train", "--resume", str(out)), "checkpoint.pt is missing")
+    assert (out / "metrics.csv").read_bytes() == before
+
+
+def test_resume_extends_the_budget_in_config_and_refuses_seed_out_and_bad_budgets(tmp_path):
+    out = tmp_path / "run"
+    assert cli("train", *B, "--epochs", "1", "--out", str(out)).returncode == 0
+    commit = json.loads((out / "config.json").read_text())["git_commit"]
+    for args, needle in ((["--seed", "3"], "drop --seed"), (["--out", str(tmp_path / "x")], "drop --seed and --out"),
+                         (["--epochs", "-1"], "--epochs must be >= 1"), (["--steps", "0"], "--steps must be >= 1")):
+        _assert_clean_error(cli("train", "--resume", str(out), *args), needle)
+    assert cli("train", "--resume", str(out), "--epochs", "2").returncode == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["budget"]["epochs"] == 2 and config["git_commit"] == commit and len(_rows(out)) == 2
+
+
+def test_a_corrupt_checkpoint_is_named_not_loaded(tmp_path):
+    out = tmp_path / "run"
+    assert cli("train", *B, "--epochs", "1", "--out", str(out)).returncode == 0
+    data = bytearray((out / "checkpoint.pt").read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = bytes(b ^ 0xFF for b in data[mid:mid + 64])
+    (out / "checkpoint.pt").write_bytes(data)
+    _assert_clean_error(cli("eval", str(out), "--episodes", "1"), "corrupt", "checkpoint.pt")
+    _assert_clean_error(cli("train", "--resume", str(out), "--epochs", "2"), "corrupt")
+
+
+def test_a_checkpoint_of_another_agent_is_refused_on_resume(tmp_path):
+    reach, other = tmp_path / "ddpg", tmp_path / "td3"
+    assert cli("train", *B, "--epochs", "1", "--out", str(reach)).returncode == 0
+    res = cli("train", "--task", "FetchReach", "--agent", "td3_her", "n_cycles=1", "n_test=1", "--epochs", "1",
+              "--out", str(other))
+    assert res.returncode == 0, res.stderr
+    (reach / "checkpoint.pt").write_bytes((other / "checkpoint.pt").read_bytes())
+    _assert_clean_error(cli("train", "--resume", str(reach), "--epochs", "2"), "checkpoint is of agent 'td3_her'")
+
+
+@pytest.mark.parametrize("setting, needle", [
+    ("lr_critic=inf", "lr_critic must be a finite number"), ("action_l2=nan", "action_l2 must be a finite"),
+    ("her_k=nan", "her_k must be a finite"), ("lr_actor=0", "lr_actor must be > 0"),
+    ("noise_eps=-1", "noise_eps must be >= 0"), ("device=cuda", "device"),
+])
+def test_non_finite_and_out_of_range_settings(setting, needle, tmp_path):
+    _assert_clean_error(cli("train", *B, "--epochs", "1", "--out", str(tmp_path / "r"), setting), needle)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("args", [["train", *B, "--seed", "-1"], ["train", *B, "--seed", str(2**64)],
+                                  ["demos", "collect", "--task", "FetchReach", "--episodes", "1", "--seed", "-1"],
+                                  ["demos", "collect", "--task", "FetchReach", "--episodes", "1", "--noise", "nan"]])
+def test_seeds_and_noise_out_of_range(args, tmp_path):
+    res = cli(*args, cwd=tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+
+
+def test_sigterm_ends_a_run_cleanly_and_it_resumes(tmp_path):
+    out = tmp_path / "run"
+    proc = popen("train", *B, "--epochs", "30", "--out", str(out))
+    deadline = time.time() + 120
+    while not (out / "metrics.csv").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "--resume" in err and "Traceback" not in err, err
+    assert cli("train", "--resume", str(out), "--epochs", str(len(_rows(out)) + 1)).returncode == 0
