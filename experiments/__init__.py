@@ -1,28 +1,69 @@
 """Presets, the grid runner and the report. Importing this registers presets and `compare` in testbed."""
 
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
-from experiments.grid import cells, collect_demos, prepare, run_grid
-from experiments.presets import PRESETS, Preset
+from experiments.estimate import print_estimate
+from experiments.grid import cells, check_cells, collect_demos, prepare, run_grid
+from experiments.presets import PRESETS, Preset, load_grid, make_grid
 from experiments.report import write_report
-from testbed.registry import COMMANDS
+from testbed.errors import UserError
+from testbed.registry import COMMANDS, get_agent
 from testbed.registry import PRESETS as REGISTERED
 
+DEMO_EPISODES = 100
+"""scripted demos a command-line grid collects per task when one of its agents learns from demos"""
 
-def compare(preset: Preset, out: Path | None, jobs: int, console: Any) -> Path:
-    """Run the grid of `preset` into `out` (default reports/<name>) and write its report."""
+
+def choose_grid(preset: str, grid: Path | None, tasks: str | None, agents: str | None, seeds: str,
+                steps: int | None, epochs: int | None, overrides: list[str]) -> Preset:
+    """The grid the command line names: --grid FILE, --tasks/--agents lists, or a preset; plus overrides."""
+    if grid is not None and tasks is not None:
+        raise UserError("give either --grid FILE or --tasks/--agents, not both")
+    if grid is not None:
+        chosen = load_grid(grid)
+    elif tasks is not None or agents is not None:
+        if not tasks or not agents:
+            raise UserError("a command-line grid needs both --tasks and --agents")
+        for label, value in (("--steps", steps), ("--epochs", epochs)):
+            if value is not None and value < 1:
+                raise UserError(f"{label} must be >= 1, got {value}")
+        names = [a for a in agents.split(",") if a]
+        takes_demos = any("demos" in {f.name for f in fields(get_agent(a).config_cls)} for a in names)
+        chosen = make_grid("custom", {"summary": "a grid from the command line", "tasks": tasks, "agents": agents,
+                                      "seeds": seeds, "steps": steps or 0,
+                                      "epochs": epochs if epochs is not None else (0 if steps else 50),
+                                      "demo_episodes": DEMO_EPISODES if takes_demos else 0})
+    elif preset in PRESETS:
+        chosen = PRESETS[preset]
+    else:
+        raise UserError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)} (or --grid FILE)")
+    if overrides:
+        chosen = replace(chosen, overrides=chosen.overrides + tuple(overrides))
+    return chosen
+
+
+def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | None, seeds: str,
+            steps: int | None, epochs: int | None, overrides: list[str], out: Path | None, jobs: int,
+            dry_run: bool, console: Any) -> Path | None:
+    """Run the chosen grid into `out` (default reports/<name>) and write its report; --dry-run estimates only."""
     from rich.progress import Progress
 
-    report_dir = out or Path("reports") / preset.name
-    prepare(preset, report_dir)
-    collect_demos(preset, report_dir)
-    todo = cells(preset)
-    console.print(f"compare {preset.name}: {len(todo)} runs, {jobs} at a time, into {report_dir}")
+    chosen = choose_grid(preset, grid, tasks, agents, seeds, steps, epochs, overrides)
+    report_dir = out or Path("reports") / chosen.name
+    if dry_run:
+        check_cells(chosen)
+        print_estimate(chosen, jobs, console)
+        return None
+    prepare(chosen, report_dir)
+    collect_demos(chosen, report_dir)
+    todo = cells(chosen)
+    console.print(f"compare {chosen.name}: {len(todo)} runs, {jobs} at a time, into {report_dir}")
     with Progress(console=console) as progress:
         bar = progress.add_task("runs", total=len(todo))
-        run_grid(preset, report_dir, jobs, on_done=lambda c: progress.advance(bar))
-    write_report(preset, report_dir)
+        run_grid(chosen, report_dir, jobs, on_done=lambda c: progress.advance(bar))
+    write_report(chosen, report_dir)
     console.print(f"wrote {report_dir / 'report.md'}, {report_dir / 'success.png'}, {report_dir / 'results.csv'}")
     return report_dir
 

@@ -6,7 +6,7 @@ import json
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, fields
+from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 from typing import Any
 
@@ -46,15 +46,28 @@ def _run_cell(task: str, agent: str, seed: int, preset: Preset, run_dir: Path, j
     return task, agent, seed
 
 
-def prepare(preset: Preset, report_dir: Path) -> None:
-    """Check every cell resolves and claim the report folder (or check it belongs to this preset)."""
+def check_cells(preset: Preset) -> None:
+    """Resolve every cell: a bad name or number anywhere in the grid is a UserError before anything runs."""
     for task, agent, seed in cells(preset):
         resolve(task, agent, seed, _overrides(preset, 2, task, agent), preset.budget(), Path("unused"))
+
+
+def prepare(preset: Preset, report_dir: Path) -> None:
+    """Check every cell resolves and claim the report folder (or check it belongs to this preset)."""
+    check_cells(preset)
+    if report_dir.exists() and not report_dir.is_dir():
+        raise UserError(f"--out {report_dir} is a file, not a folder; choose another")
     marker = report_dir / "preset.json"
     if report_dir.exists() and any(report_dir.iterdir()):
         if not marker.exists():
             raise UserError(f"--out {report_dir} exists and is not a compare report; choose another folder")
-        if json.loads(marker.read_text()) != json.loads(json.dumps(asdict(preset))):
+        try:
+            recorded = json.loads(marker.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+            raise UserError(f"--out {report_dir}: its preset.json is corrupt; choose another folder") from None
+        defaults = {f.name: f.default for f in fields(Preset) if f.default is not MISSING}  # fields added later
+        recorded = {**json.loads(json.dumps(defaults)), **recorded} if isinstance(recorded, dict) else recorded
+        if recorded != json.loads(json.dumps(asdict(preset))):
             raise UserError(f"--out {report_dir} holds a report of another grid; choose another folder")
         return
     report_dir.mkdir(parents=True, exist_ok=True)

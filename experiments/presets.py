@@ -1,11 +1,31 @@
-"""Named grids for `testbed compare`: tasks x agents x seeds under one budget."""
+"""Grids for `testbed compare`: tasks x agents x seeds under one budget, written as data (TOML).
+
+The shipped presets are the files in experiments/grids/ (`testbed compare --list`); a user's grid is a
+file of the same form (`--grid FILE`) or command-line lists (`--tasks ... --agents ... --seeds 0-4`):
+
+    summary = "what the grid answers"
+    tasks = ["FetchPush", "FetchPickAndPlace"]
+    agents = ["ddpg_her", "her_bc"]
+    seeds = "0-4"                 # or a list [0, 1, 2]
+    steps = 300000                # env steps per run (or epochs = N)
+    overrides = ["n_test=20"]     # field=value for every run
+    demo_episodes = 100           # scripted demos collected per task for the agents that take --demos
+    [agent_overrides]
+    her_bc = ["demo_batch_size=128"]
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
 
-from testbed.tasks import TASKS
+from testbed.errors import UserError
 from testbed.types import Budget
+
+GRIDS = Path(__file__).parent / "grids"
+"""The shipped presets, one TOML file each, named by its stem."""
 
 
 @dataclass(frozen=True)
@@ -17,7 +37,8 @@ class Preset:
     tasks: tuple[str, ...]
     agents: tuple[str, ...]
     seeds: tuple[int, ...]
-    epochs: int
+    epochs: int = 0
+    """budget in epochs per run, when steps is 0"""
     overrides: tuple[str, ...] = field(default_factory=tuple)
     steps: int | None = None
     """budget in env steps for every run instead of epochs (epochs differ in size between families)"""
@@ -25,29 +46,91 @@ class Preset:
     """scripted demos per task, collected into the report folder for the agents that take --demos"""
     agent_overrides: dict[str, tuple[str, ...]] = field(default_factory=dict)
     """extra overrides for some agents only, after `overrides` (e.g. how an MPC agent splits its budget)"""
+    improvement: tuple[str, ...] = ()
+    """two agents X, Y whose probability of improvement P(X > Y) the report gives (default: every agent
+    against the grid's first)"""
 
     def budget(self) -> Budget:
         return Budget(env_steps=self.steps) if self.steps else Budget(epochs=self.epochs)
 
 
-MODEL_FREE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "ppo")
-THESIS_AGENTS = ("ddpg", "ddpg_her", "ppo")
-FAMILIES = ("ddpg", "ddpg_her", "ppo", "mpc_mlp", "mpc_ensemble", "bc", "her_bc", "ddpgfd")
+def parse_seeds(spec: Any) -> tuple[int, ...]:
+    """Seeds from "0-4", "0,3,7", an int or a list of ints; each in [0, 2**32)."""
+    try:
+        if isinstance(spec, list):
+            seeds = [int(s) for s in spec if not isinstance(s, bool)]
+            if len(seeds) != len(spec):
+                raise ValueError
+        elif isinstance(spec, int) and not isinstance(spec, bool):
+            seeds = [spec]
+        else:
+            seeds = []
+            for part in str(spec).split(","):
+                lo, _, hi = part.strip().partition("-")
+                a, b = int(lo), int(hi) if hi else int(lo)
+                if b < a:
+                    raise UserError(f"seeds {part.strip()!r}: the range runs backwards; write low-high, e.g. 0-4")
+                seeds += range(a, b + 1)
+    except ValueError:
+        raise UserError(f"seeds {spec!r}: expected a range like 0-4, a list like 0,3,7, or ints") from None
+    if not seeds or any(not 0 <= s < 2**32 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise UserError(f"seeds {spec!r}: expected distinct seeds in [0, 2**32)")
+    return tuple(seeds)
 
-PRESETS: dict[str, Preset] = {
-    p.name: p
-    for p in [
-        Preset("smoke", "one short epoch of ddpg_her and ppo on FetchReach: checks an install in about a minute",
-               ("FetchReach",), ("ddpg_her", "ppo"), (0,), 1, ("n_cycles=2",)),
-        Preset("quick", "FetchReach sparse+dense, the five model-free agents, 2 seeds, 5 epochs (~5-10 min on 2 cores)",
-               ("FetchReach", "FetchReach-dense"), MODEL_FREE, (0, 1), 5),
-        Preset("families", "FetchReach: the four families side by side (model-free, model-based, imitation, "
-               "RL+demos with 100 scripted demos), 1 seed, 3,000 env steps each",
-               ("FetchReach",), FAMILIES, (0,), 0, ("n_test=5",), steps=3000, demo_episodes=100,
-               agent_overrides={a: ("rollouts_per_epoch=5",) for a in ("mpc_mlp", "mpc_ensemble")}),
-        Preset("push", "FetchPush sparse+dense, ddpg / ddpg_her / ppo, 2 seeds, 20 epochs (~2 h on 2 cores)",
-               ("FetchPush", "FetchPush-dense"), THESIS_AGENTS, (0, 1), 20),
-        Preset("thesis", "the seed thesis grid: 6 tasks x sparse/dense x ddpg / ddpg_her / ppo, 350 epochs",
-               tuple(t for t, task in TASKS.items() if task.goal_dim > 0), THESIS_AGENTS, (0,), 350),
-    ]
-}
+
+def _strings(value: Any, what: str) -> tuple[str, ...]:
+    if isinstance(value, str):
+        value = [v for v in value.split(",") if v]
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise UserError(f"{what} must be a list of strings, got {value!r}")
+    return tuple(value)
+
+
+def make_grid(name: str, data: dict[str, Any]) -> Preset:
+    """A Preset from the grid file's (or the command line's) fields; unknown or ill-typed fields: UserError."""
+    known = {f.name for f in fields(Preset)} - {"name"}
+    unknown = set(data) - known
+    if unknown:
+        raise UserError(f"grid {name}: unknown field(s) {', '.join(sorted(unknown))}; "
+                        f"valid: {', '.join(sorted(known))}")
+    for need in ("tasks", "agents"):
+        if need not in data:
+            raise UserError(f"grid {name}: needs {need} = [...]")
+    ints = {}
+    for key in ("epochs", "steps", "demo_episodes"):
+        value = data.get(key, 0)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise UserError(f"grid {name}: {key} must be an integer >= 0, got {value!r}")
+        ints[key] = value
+    if not ints["epochs"] and not ints["steps"]:
+        raise UserError(f"grid {name}: give a budget, steps = N or epochs = N")
+    per_agent = data.get("agent_overrides", {})
+    if not isinstance(per_agent, dict):
+        raise UserError(f"grid {name}: agent_overrides must be a table of agent = [\"field=value\", ...]")
+    return Preset(name=name, summary=str(data.get("summary", "")), tasks=_strings(data["tasks"], "tasks"),
+                  agents=_strings(data["agents"], "agents"), seeds=parse_seeds(data.get("seeds", [0])),
+                  epochs=ints["epochs"], steps=ints["steps"] or None, demo_episodes=ints["demo_episodes"],
+                  overrides=_strings(data.get("overrides", []), "overrides"),
+                  agent_overrides={a: _strings(v, f"agent_overrides.{a}") for a, v in per_agent.items()},
+                  improvement=_pair(data.get("improvement", []), name))
+
+
+def _pair(value: Any, name: str) -> tuple[str, ...]:
+    pair = _strings(value, "improvement")
+    if pair and len(pair) != 2:
+        raise UserError(f"grid {name}: improvement names two agents X, Y, got {list(pair)}")
+    return pair
+
+
+def load_grid(path: Path) -> Preset:
+    """The grid in a TOML file, named by its stem."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"--grid {path}: cannot read it ({type(e).__name__})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"--grid {path} is not valid TOML: {e}") from None
+    return make_grid(path.stem, data)
+
+
+PRESETS: dict[str, Preset] = {p.stem: load_grid(p) for p in sorted(GRIDS.glob("*.toml"))}

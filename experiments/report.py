@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import stats
 from experiments.grid import cell_dir, cells
 from experiments.presets import Preset
 from testbed.registry import get_agent
@@ -46,6 +47,19 @@ def _curves(preset: Preset, report_dir: Path) -> dict[tuple[str, str], list[list
     return out
 
 
+def group_stats(results: list[dict], task: str, agent: str) -> dict[str, float | None]:
+    """IQM and 95% stratified-bootstrap interval over seeds of final and best test success and of the env
+    steps to THRESHOLD (a seed that never got there counts as never: inf, shown as not reached)."""
+    rs = [r for r in results if r["task"] == task and r["agent"] == agent]
+    out: dict[str, float | None] = {"n_seeds": float(len(rs))}
+    for key, col in (("final", "final_test_success"), ("best", "max_test_success"), ("steps_to_0.9", "steps_to_0.9")):
+        values = [np.inf if r[col] is None else float(r[col]) for r in rs]
+        s = stats.summary(values)
+        for part in ("iqm", "ci_lo", "ci_hi"):
+            out[f"{key}_{part}"] = None if not np.isfinite(s[part]) else s[part]
+    return out
+
+
 def write_results(preset: Preset, report_dir: Path) -> list[dict]:
     results = []
     for task, agent, seed in cells(preset):
@@ -54,6 +68,9 @@ def write_results(preset: Preset, report_dir: Path) -> list[dict]:
             t = TASKS[task]
             results.append({"task": task, "env": t.env_id, "reward": t.reward_type, "agent": agent, "seed": seed,
                             **run_summary(rows)})
+    groups = {(r["task"], r["agent"]) for r in results}
+    by_group = {g: group_stats(results, *g) for g in groups}
+    results = [{**r, **by_group[(r["task"], r["agent"])]} for r in results]
     with open(report_dir / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(results[0]))
         w.writeheader()
@@ -99,9 +116,97 @@ def write_markdown(preset: Preset, report_dir: Path, results: list[dict]) -> Non
             steps = f"{int(np.median(hits))}" if hits else "not reached"
             lines.append(f"| {task} | {agent} | {final.mean():.2f} ± {final.std():.2f} | {steps} | "
                          f"{len(hits)}/{len(rs)} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
-    lines += ["", "![test success against env steps](success.png)", "",
+    lines += _stats_section(preset, results)
+    lines += ["", "![test success against env steps: IQM over seeds, shaded 95% interval](success.png)", "",
+              "![performance profile of final test success over all tasks](profiles.png)", "",
               "Files: `results.csv` (one row per run), `runs/<task>__<agent>__<seed>/metrics.csv` (one row per epoch)."]
     (report_dir / "report.md").write_text("\n".join(lines) + "\n")
+
+
+def _fmt(r: dict, key: str, digits: int = 2) -> str:
+    iqm, lo, hi = r[f"{key}_iqm"], r[f"{key}_ci_lo"], r[f"{key}_ci_hi"]
+    if iqm is None:
+        return "not reached"
+    fmt = (lambda v: "inf" if v is None else f"{v:,.0f}") if digits == 0 else \
+        (lambda v: "inf" if v is None else f"{v:.{digits}f}")
+    return f"{fmt(iqm)} [{fmt(lo)}, {fmt(hi)}]"
+
+
+def _stats_section(preset: Preset, results: list[dict]) -> list[str]:
+    """Per task and agent IQM [95% CI] over seeds; the aggregate over tasks; probabilities of improvement."""
+    lines = ["", "## Over seeds, as rliable reports: IQM [95% stratified-bootstrap interval]", "",
+             "| task | agent | seeds | final success | best success | env steps to 0.9 |", "|---|---|---|---|---|---|"]
+    few = False
+    for task in preset.tasks:
+        for agent in preset.agents:
+            r = next((x for x in results if x["task"] == task and x["agent"] == agent), None)
+            if r is None:
+                continue
+            n = int(r["n_seeds"])
+            few |= n < 3
+            lines.append(f"| {task} | {agent} | {n}{' (!)' if n < 3 else ''} | {_fmt(r, 'final')} | "
+                         f"{_fmt(r, 'best')} | {_fmt(r, 'steps_to_0.9', 0)} |")
+    if few:
+        lines += ["", "(!) fewer than 3 seeds: the interval is not to be trusted; run more seeds (`--seeds 0-4`)."]
+    matrices = final_matrices(preset, results)
+    if len(preset.tasks) > 1 and matrices:
+        lines += ["", "Aggregate over tasks (final success, runs x tasks, stratified by task):", "",
+                  "| agent | IQM [95% CI] |", "|---|---|"]
+        for agent, m in matrices.items():
+            lo, hi = stats.stratified_bootstrap_ci(m)
+            lines.append(f"| {agent} | {stats.iqm(m):.2f} [{lo:.2f}, {hi:.2f}] |")
+    pairs = [(a, b) for a, b in improvement_pairs(preset) if a in matrices and b in matrices]
+    if pairs:
+        lines += ["", "Probability of improvement P(X > Y) of final success (per task, averaged over tasks):", "",
+                  "| X | Y | P(X > Y) |", "|---|---|---|"]
+        lines += [f"| {a} | {b} | {stats.probability_of_improvement(matrices[a], matrices[b]):.2f} |" for a, b in pairs]
+    return lines
+
+
+def final_matrices(preset: Preset, results: list[dict]) -> dict[str, np.ndarray]:
+    """Per agent its final test success as (seeds, tasks), for the agents that ran every task with the
+    same number of seeds (the stratified statistics need a full matrix)."""
+    out = {}
+    for agent in preset.agents:
+        cols = [[r["final_test_success"] for r in results if r["agent"] == agent and r["task"] == t]
+                for t in preset.tasks]
+        if cols and all(cols) and len({len(c) for c in cols}) == 1:
+            out[agent] = np.array(cols, np.float64).T
+    return out
+
+
+def improvement_pairs(preset: Preset) -> list[tuple[str, str]]:
+    """The named pair of the grid (`improvement = ["X", "Y"]`), else every agent against the grid's first."""
+    if preset.improvement:
+        return [(preset.improvement[0], preset.improvement[1])]
+    return [(a, preset.agents[0]) for a in preset.agents[1:]]
+
+
+def plot_profiles(preset: Preset, report_dir: Path, results: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    taus = np.linspace(0.0, 1.0, 101)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for agent, m in final_matrices(preset, results).items():
+        family = get_agent(agent).family
+        ax.plot(taus, stats.performance_profile(m, taus), color=FAMILY_COLOURS.get(family, "tab:gray"),
+                label=f"{agent} ({family})")
+    ax.set_xlabel("final test success threshold tau")
+    ax.set_ylabel("fraction of runs > tau")
+    ax.set_title(f"performance profile, {len(preset.tasks)} task(s)")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.savefig(report_dir / "profiles.png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+
+
+def iqm_curve(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IQM over seeds at each epoch and its 95% bootstrap interval. s (seeds, n) -> three (n,)."""
+    mid = np.array([stats.iqm(s[:, j]) for j in range(s.shape[1])])
+    ci = np.array([stats.stratified_bootstrap_ci(s[:, j], n_boot=500) for j in range(s.shape[1])])
+    return mid, ci[:, 0], ci[:, 1]
 
 
 def plot(preset: Preset, report_dir: Path) -> None:
@@ -130,15 +235,17 @@ def plot(preset: Preset, report_dir: Path) -> None:
                 ax.axhline(s.mean(0).max(), color=colour, linestyle=STYLES[k % len(STYLES)],
                            label=f"{agent} ({family}, no env steps)")
                 continue
-            ax.plot(steps, s.mean(0), color=colour, linestyle=STYLES[k % len(STYLES)],
-                    marker=MARKERS[k % len(MARKERS)], markersize=7 - 1.5 * (k % 3), label=f"{agent} ({family})")
-            ax.fill_between(steps, s.min(0), s.max(0), color=colour, alpha=0.15)
+            mid, lo, hi = iqm_curve(s)
+            ax.plot(steps, mid, color=colour, linestyle=STYLES[k % len(STYLES)],
+                    marker=MARKERS[k % len(MARKERS)], markersize=7 - 1.5 * (k % 3),
+                    label=f"{agent} ({family}, {s.shape[0]} seed{'s' if s.shape[0] > 1 else ''})")
+            ax.fill_between(steps, lo, hi, color=colour, alpha=0.15)
         ax.set_title(task)
         ax.set_xlabel("env steps")
         ax.set_ylim(-0.05, 1.05)
     for ax in axes.flat[n:]:
         ax.axis("off")
-    axes[0][0].set_ylabel("test success rate")
+    axes[0][0].set_ylabel("test success rate (IQM over seeds)")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
@@ -150,3 +257,4 @@ def write_report(preset: Preset, report_dir: Path) -> None:
     results = write_results(preset, report_dir)
     write_markdown(preset, report_dir, results)
     plot(preset, report_dir)
+    plot_profiles(preset, report_dir, results)

@@ -197,24 +197,34 @@ def evaluate_cmd(
         console.print(f"wrote {video} ({n} frames)")
 
 
-@app.command()
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def compare(
+    ctx: typer.Context,
     preset: str = typer.Option("families", help="grid preset, see `testbed compare --list`"),
-    out: Path | None = typer.Option(None, help="report folder (default reports/<preset>); an existing one is resumed"),
+    grid: Path | None = typer.Option(None, help="a grid file (TOML: tasks, agents, seeds, steps or epochs, "
+                                     "overrides, agent_overrides, demo_episodes) instead of a preset"),
+    tasks: str | None = typer.Option(None, help="a grid from the command line: comma-separated tasks"),
+    agents: str | None = typer.Option(None, help="with --tasks: comma-separated agents"),
+    seeds: str = typer.Option("0", help="with --tasks: seeds, e.g. 0-4 or 0,3,7"),
+    steps: int | None = typer.Option(None, help="with --tasks: env steps per run"),
+    epochs: int | None = typer.Option(None, help="with --tasks: epochs per run (default 50 unless --steps)"),
+    out: Path | None = typer.Option(None, help="report folder (default reports/<grid>); an existing one is resumed"),
     jobs: int = typer.Option(0, help="runs in parallel (0 = one per core)"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="print the cells and an estimate of CPU-hours; run nothing"),
     list_presets: bool = typer.Option(False, "--list", help="list the presets and exit"),
 ) -> None:
-    """Train a preset grid (tasks x agents x seeds) and write report.md, success.png and results.csv."""
+    """Train a grid (tasks x agents x seeds) and write report.md, success.png and results.csv. The grid is a
+    preset, a --grid file, or --tasks/--agents/--seeds lists; extra `field=value` arguments apply to every run."""
     load_plugins()
     if list_presets:
         for p in PRESETS.values():
             console.print(f"{p.name}: {p.summary}")
         return
-    if preset not in PRESETS:
-        raise UserError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
     if jobs < 0:
         raise UserError(f"--jobs must be >= 0, got {jobs}")
-    COMMANDS["compare"](PRESETS[preset], out, jobs or os.cpu_count() or 1, console)
+    COMMANDS["compare"](preset=preset, grid=grid, tasks=tasks, agents=agents, seeds=seeds, steps=steps,
+                        epochs=epochs, overrides=list(ctx.args), out=out, jobs=jobs or os.cpu_count() or 1,
+                        dry_run=dry_run, console=console)
 
 
 INTERRUPTED = 130

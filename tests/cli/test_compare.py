@@ -26,3 +26,39 @@ def test_compare_refuses_a_folder_of_another_kind(tmp_path):
     res = cli("compare", "--preset", "smoke", "--out", str(tmp_path))
     assert res.returncode == 2 and "not a compare report" in res.stderr
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_command_line_and_file_grids_dry_run(tmp_path):
+    res = cli("compare", "--tasks", "FetchPush,FetchPickAndPlace", "--agents", "ddpg_her,her_bc", "--seeds", "0-4",
+              "--steps", "300000", "n_test=20", "--dry-run", "--out", str(tmp_path / "r"))
+    assert res.returncode == 0, res.stderr
+    assert "20 cells" in res.stdout and "CPU-hours" in res.stdout and not (tmp_path / "r").exists()
+    grid = tmp_path / "mine.toml"
+    grid.write_text('tasks = ["FetchReach"]\nagents = ["ddpg_her"]\nseeds = [0, 1, 2]\nepochs = 4\n')
+    res = cli("compare", "--grid", str(grid), "--dry-run")
+    assert res.returncode == 0 and "3 cells" in res.stdout, res.stderr
+    listed = cli("compare", "--list").stdout
+    assert all(name in listed for name in ("families:", "families-manipulation:", "thesis:", "smoke:"))
+
+
+def test_thesis_dry_run_estimates_cpu_hours():
+    res = cli("compare", "--preset", "thesis", "--dry-run")
+    assert res.returncode == 0, res.stderr
+    assert "108 cells" in res.stdout  # 12 tasks x 3 agents x 3 seeds
+
+
+def test_bad_grids_get_one_line(tmp_path):
+    from tests.cli.test_bad_input import _assert_clean_error
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("tasks = [FetchReach\n")
+    _assert_clean_error(cli("compare", "--grid", str(bad)), "not valid TOML")
+    bad.write_text('tasks = ["FetchReach"]\nagents = ["ddpg_her"]\nepochs = 1\ncolour = "red"\n')
+    _assert_clean_error(cli("compare", "--grid", str(bad)), "unknown field(s) colour")
+    bad.write_text('tasks = ["FetchReach"]\nagents = ["ddpg_her"]\n')
+    _assert_clean_error(cli("compare", "--grid", str(bad)), "give a budget")
+    _assert_clean_error(cli("compare", "--tasks", "FetchReach", "--agents", "ddpg_her", "--seeds", "3-1"), "backwards")
+    _assert_clean_error(cli("compare", "--tasks", "FetchReach", "--agents", "dqn", "--dry-run"), "unknown agent")
+    _assert_clean_error(cli("compare", "--grid", str(tmp_path / "missing.toml")), "cannot read")
+    (tmp_path / "file").write_text("x")
+    _assert_clean_error(cli("compare", "--preset", "smoke", "--out", str(tmp_path / "file")), "is a file")

@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import pytest
+
 from testbed.train import resolve, train
 from testbed.types import Budget
 
@@ -31,7 +33,15 @@ def test_ddpg_and_ppo_run_and_log_on_sparse_push(tmp_path):
         assert (tmp_path / f"FetchPush__{agent}" / "metrics.csv").exists()
 
 
-def test_td3_and_sac_her_train_a_short_epoch(tmp_path):
-    for agent in ("td3_her", "sac_her"):
-        rows = _train("FetchReach", agent, tmp_path, Budget(epochs=1), "n_cycles=2", "n_batches=10")
-        assert rows[0]["env_steps"] == 200 and "critic_loss" in rows[0]
+@pytest.mark.parametrize("agent", ["td3_her", "sac_her"])
+def test_td3_and_sac_her_solve_fetch_reach_within_5000_steps(agent, tmp_path):
+    rows = _train("FetchReach", agent, tmp_path, Budget(env_steps=5000))
+    assert rows[-1]["env_steps"] == 5000 and "critic_loss" in rows[0]
+    assert max(r["test_success_rate"] for r in rows) >= 0.9, [r["test_success_rate"] for r in rows]
+
+
+def test_emulated_workers_learn_fetch_reach(tmp_path):
+    """Two baselines workers in one process (4 envs per cycle, batch 2 x 256) solve FetchReach as one does."""
+    rows = _train("FetchReach", "ddpg_her", tmp_path, Budget(env_steps=6000), "settings=workers2")
+    assert rows[0]["env_steps"] == 2000  # 10 cycles x 2 workers x 2 envs x 50 steps
+    assert max(r["test_success_rate"] for r in rows) >= 0.9, [r["test_success_rate"] for r in rows]

@@ -1,0 +1,50 @@
+"""`testbed compare --dry-run`: the grid's cells and the CPU-hours they would take, from measured rates."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from experiments.grid import _overrides, cells
+from experiments.presets import Preset
+from testbed.tasks import TASKS
+from testbed.train import resolve
+
+RATES = tomllib.loads((Path(__file__).parent / "rates.toml").read_text())["rates"]
+"""env steps per CPU-second by agent, measured on the project's 2-vCPU machine (experiments/rates.toml)"""
+HAND_FACTOR = 1.3
+
+
+def cell_steps(preset: Preset, task: str, agent: str, seed: int) -> int:
+    """The env steps one cell trains: its step budget, or its epochs times an off-policy epoch's size
+    (n_cycles x n_envs x horizon; other agents' epochs hold the same steps)."""
+    if preset.steps:
+        return preset.steps
+    run = resolve(task, agent, seed, _overrides(preset, 2, task, agent), preset.budget(), Path("unused"))
+    t = TASKS[task]
+    cycles = getattr(run.agent_cfg, "n_cycles", 0) or (10 if task.startswith("FetchReach") else 50)
+    workers = getattr(run.agent_cfg, "workers", 1)
+    return preset.epochs * cycles * workers * run.train_cfg.n_envs * t.horizon
+
+
+def cpu_hours(preset: Preset, task: str, agent: str, seed: int) -> float:
+    rate = float(RATES.get(agent, RATES["default"]))
+    factor = HAND_FACTOR if TASKS[task].family == "hand" else 1.0
+    return cell_steps(preset, task, agent, seed) * factor / rate / 3600.0
+
+
+def print_estimate(preset: Preset, jobs: int, console: Any) -> float:
+    """Print every cell with its env steps and CPU-hours, and the total; returns the total CPU-hours."""
+    from rich.table import Table
+
+    table = Table("task", "agent", "seed", "env steps", "CPU-h", title=f"grid {preset.name}: dry run")
+    total = 0.0
+    for task, agent, seed in cells(preset):
+        h = cpu_hours(preset, task, agent, seed)
+        total += h
+        table.add_row(task, agent, str(seed), f"{cell_steps(preset, task, agent, seed):,}", f"{h:.2f}")
+    console.print(table)
+    console.print(f"{len(cells(preset))} cells, about {total:.1f} CPU-hours (measured rates at default settings, "
+                  f"experiments/rates.toml): about {total / max(1, jobs):.1f} h wall with {jobs} at a time here")
+    return total
