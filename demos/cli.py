@@ -96,6 +96,8 @@ def list_cmd() -> None:
     """The local datasets, with their task, expert and success rate."""
     import minari
 
+    for left in ds.leftovers():
+        console.print(f"warning: {left} is the leftover of a killed `demos collect`, not a dataset; delete it")
     table = Table("id", "task", "episodes", "steps", "expert", "success")
     for dataset_id, meta in sorted(minari.list_local_datasets().items()):
         table.add_row(dataset_id, str(meta.get("testbed_task", "-")),

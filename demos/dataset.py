@@ -9,9 +9,15 @@ Written without minari's DataCollector (which needs jax), from EpisodeBuffers.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+import shutil
+import tempfile
 import warnings
+from collections.abc import Iterator
 from importlib.metadata import version
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -55,8 +61,25 @@ def next_free_id(dataset_id: str) -> str:
     return f"{stem}-v{n}"
 
 
+def check_id(dataset_id: str) -> None:
+    """UserError unless dataset_id is one the testbed writes and Minari itself parses (namespace/name-vN;
+    Minari wants a namespace of 2+ characters and no dots in the name)."""
+    from minari.dataset.minari_dataset import parse_dataset_id
+    from minari.namespace import NAMESPACE_REGEX
+
+    try:
+        namespace, _, _ = parse_dataset_id(dataset_id)
+        ok = bool(ID_RE.match(dataset_id)) and namespace is not None and NAMESPACE_REGEX.fullmatch(namespace)
+    except ValueError:
+        ok = False
+    if not ok:
+        raise UserError(f"dataset id {dataset_id!r} must look like namespace/name-v0: lower case, a namespace of "
+                        "2+ characters, letters, digits, - and _ (e.g. fetch-push/scripted-v0)")
+
+
 def refuse_existing(dataset_id: str) -> None:
-    """UserError if dataset_id exists locally: datasets are never overwritten."""
+    """UserError if dataset_id is malformed or exists locally: datasets are never overwritten."""
+    check_id(dataset_id)
     if dataset_id in local_ids():
         raise UserError(f"dataset {dataset_id!r} exists and is never overwritten; next free id: "
                         f"{next_free_id(dataset_id)}")
@@ -67,8 +90,6 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    if not ID_RE.match(dataset_id):
-        raise UserError(f"dataset id {dataset_id!r} must look like namespace/name-v0 (lower case)")
     refuse_existing(dataset_id)
     buffers, successes = [], []
     for batch in episodes:
@@ -88,18 +109,75 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
                 terminations=[False] * t, truncations=[False] * (t - 1) + [True], infos=infos,
             ))
             successes.append(float(batch.success[b, -1]))
-    with warnings.catch_warnings():  # minari asks for an e-mail address and a code permalink
-        warnings.simplefilter("ignore", UserWarning)
-        dataset = minari.create_dataset_from_buffers(
-            dataset_id, buffers, env=task.env_id, algorithm_name=expert, author="manipulation-testbed",
-            description=f"{task.name} demonstrations by {expert} (action noise {noise}), written by the testbed",
-        )
-    dataset.storage.update_metadata({
-        "testbed_task": task.name, "testbed_expert": expert, "testbed_noise": noise,
-        "testbed_success_rate": float(np.mean(successes)),
-        "testbed_versions": {p: version(p) for p in ("mujoco", "gymnasium-robotics", "minari", "numpy")},
-    })
-    return dataset
+    with staging_store() as staging:  # written aside, moved into place whole: a kill leaves no half dataset
+        with warnings.catch_warnings():  # minari asks for an e-mail address and a code permalink
+            warnings.simplefilter("ignore", UserWarning)
+            dataset = minari.create_dataset_from_buffers(
+                dataset_id, buffers, env=task.env_id, algorithm_name=expert, author="manipulation-testbed",
+                description=f"{task.name} demonstrations by {expert} (action noise {noise}), written by the testbed",
+            )
+        dataset.storage.update_metadata({
+            "testbed_task": task.name, "testbed_expert": expert, "testbed_noise": noise,
+            "testbed_success_rate": float(np.mean(successes)),
+            "testbed_versions": {p: version(p) for p in ("mujoco", "gymnasium-robotics", "minari", "numpy")},
+        })
+        del dataset
+        publish(staging, dataset_id)
+    return minari.load_dataset(dataset_id)
+
+
+STAGING = ".testbed-staging-"
+"""Prefix of the hidden folders a dataset is written into before it is moved into the store (Minari
+lists no hidden folder, so a killed write's leftover is never shown as a dataset)."""
+
+
+@contextlib.contextmanager
+def staging_store() -> Iterator[Path]:
+    """A private hidden store beside the real one; MINARI_DATASETS_PATH points there inside the block."""
+    root = Path(datasets_path())
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f"{STAGING}{os.getpid()}-", dir=root))
+    except OSError as e:
+        raise UserError(f"the dataset store {root} is not writable ({e.strerror}); set MINARI_DATASETS_PATH") from None
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(staging)
+    try:
+        yield staging
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def publish(staging: Path, dataset_id: str) -> None:
+    """Move a dataset written into `staging` into the real store in one rename (with its namespace's
+    metadata if the store lacks it); an id taken meanwhile is refused, the staged copy dropped."""
+    namespace, name = dataset_id.split("/", 1)
+    root = staging.parent
+    src, dst = staging / namespace / name, root / namespace / name
+    (root / namespace).mkdir(parents=True, exist_ok=True)
+    meta = "namespace_metadata.json"
+    if (staging / namespace / meta).exists() and not (root / namespace / meta).exists():
+        shutil.copy2(staging / namespace / meta, root / namespace / meta)
+    try:
+        os.rename(src, dst)  # fails if dst exists and is not empty: never overwritten
+    except OSError:
+        raise UserError(f"dataset {dataset_id!r} was written by another process meanwhile; nothing overwritten, "
+                        f"next free id: {next_free_id(dataset_id)}") from None
+
+
+def leftovers() -> list[Path]:
+    """Staging folders of killed writes in the store (their pids are gone)."""
+    root = Path(datasets_path())
+    out = []
+    for p in root.glob(f"{STAGING}*") if root.is_dir() else []:
+        pid = p.name.removeprefix(STAGING).split("-", 1)[0]
+        if not (pid.isdigit() and Path(f"/proc/{pid}").exists()):
+            out.append(p)
+    return out
 
 
 def load(dataset_id: str) -> Any:

@@ -105,3 +105,27 @@ def test_sigterm_ends_a_run_cleanly_and_it_resumes(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "--resume" in err and "Traceback" not in err, err
     assert cli("train", "--resume", str(out), "--epochs", str(len(_rows(out)) + 1)).returncode == 0
+
+
+def test_dataset_ids_minari_refuses_are_refused_before_collecting(tmp_path):
+    env = {"MINARI_DATASETS_PATH": str(tmp_path / "store")}
+    import os
+
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        for bad in ("t/x-v0", "ab/c.d-v0", "Fetch/x-v0"):
+            res = cli("demos", "collect", "--task", "FetchReach", "--episodes", "2", "--id", bad)
+            _assert_clean_error(res, "must look like namespace/name-v0")
+            assert "collecting" not in res.stdout  # refused before any episode
+        assert not (tmp_path / "store").exists() or not any((tmp_path / "store").iterdir())
+        # a killed write's staging folder is never listed as a dataset, and `demos list` names it
+        assert cli("demos", "collect", "--task", "FetchReach", "--episodes", "2", "--id", "ok/x-v0").returncode == 0
+        (tmp_path / "store" / ".testbed-staging-999999999-abcd" / "ok").mkdir(parents=True)
+        res = cli("demos", "list")
+        assert res.returncode == 0 and "ok/x-v0" in res.stdout and "leftover of a killed" in res.stdout
+        assert cli("train", "--task", "FetchReach", "--agent", "bc", "--demos", "ok/x-v0", "--epochs", "1",
+                   "--out", str(tmp_path / "bc")).returncode == 0
+    finally:
+        for k, v in old.items():
+            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
