@@ -97,9 +97,30 @@ def run_grid(preset: Preset, report_dir: Path, jobs: int, on_done: Any = None) -
             if on_done:
                 on_done(c)
         return
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=die_with_parent)
+    try:
         futures = [pool.submit(_run_cell, *c, preset, cell_dir(report_dir, *c), jobs) for c in todo]
         for f in as_completed(futures):
             c = f.result()
             if on_done:
                 on_done(c)
+    except BaseException:  # Ctrl-C, SIGTERM, a failed cell: stop the running cells now (each resumes later)
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def die_with_parent() -> None:
+    """In a grid worker: the kernel sends it SIGTERM when the driver dies, even by SIGKILL (Linux
+    PR_SET_PDEATHSIG), so no orphan keeps training a cell that a rerun of `compare` also trains."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: no such call; the driver's own shutdown still applies
+        return
+    if os.getppid() == 1:  # the driver died before the call took effect
+        os._exit(1)

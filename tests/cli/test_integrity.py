@@ -129,3 +129,44 @@ def test_dataset_ids_minari_refuses_are_refused_before_collecting(tmp_path):
     finally:
         for k, v in old.items():
             os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+
+
+def _children(pid):
+    import os
+
+    kids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        kids.append(int(d))
+            except (OSError, IndexError, ValueError):
+                pass
+    return kids
+
+
+def _alive(pid):
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_killed_compare_leaves_no_worker_training(tmp_path):
+    out = tmp_path / "report"
+    proc = popen("compare", "--preset", "smoke", "--out", str(out), "--jobs", "2", "n_cycles=20")
+    deadline = time.time() + 180
+    while not list(out.glob("runs/*/config.json")) and time.time() < deadline:
+        time.sleep(0.2)
+    workers = [k for k in _children(proc.pid) if _alive(k)]
+    assert workers, "the grid's pool workers should be running"
+    proc.kill()  # SIGKILL: the driver runs no cleanup of its own
+    proc.wait(timeout=30)
+    deadline = time.time() + 30
+    while any(_alive(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(w) for w in workers)
