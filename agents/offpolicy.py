@@ -25,6 +25,9 @@ from testbed.replay import EpisodeReplay, HerConfig, WorkerReplays
 from testbed.tasks import Task
 from testbed.types import Batch, Budget, Episodes, EpochStats, Obs
 
+MAX_BUFFER = 100_000_000
+"""the largest replay accepted (FetchPush at 1e8 transitions holds ~14 GB)"""
+
 
 @dataclass(frozen=True)
 class OffPolicyConfig:
@@ -120,6 +123,8 @@ class OffPolicyConfig:
         for name in ("random_eps",):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
+        if self.buffer_size > MAX_BUFFER:
+            raise ValueError(f"buffer_size must be <= {MAX_BUFFER:,} transitions, got {self.buffer_size:,}")
         for name in ("noise_eps", "action_l2", "target_noise", "target_noise_clip"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -176,8 +176,10 @@ def evaluate_cmd(
 
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
-    if video is not None and video.exists():
-        raise UserError(f"--video {video} already exists; it is not overwritten")
+    if video is not None:
+        from testbed.video import check_output
+
+        check_output(video)  # before evaluating: a bad path is found in a second, not after the work
     run = from_run_dir(run_dir)
     state = runs.load_checkpoint(run_dir)
     agent = make_agent(run)
@@ -248,6 +250,10 @@ def main() -> None:
         sys.exit(rc if isinstance(rc, int) else 0)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except OSError as e:  # a path the system refuses (too long, read-only, a file where a folder should be)
+        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+        print(f"error: cannot write or read{where}: {e.strerror or e}", file=sys.stderr)
         sys.exit(2)
     except (typer.Exit, SystemExit) as e:
         sys.exit(getattr(e, "exit_code", getattr(e, "code", 0)))

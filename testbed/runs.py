@@ -48,8 +48,11 @@ def hold(run_dir: Path, what: str = "run folder") -> Iterator[None]:
     """Hold run_dir's exclusive lock for the block; a second writer gets a UserError at once.
 
     The lock is the kernel's (flock), so it dies with its process: a killed run leaves nothing to clean."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    fd = os.open(run_dir / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(run_dir / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        raise UserError(f"cannot write the {what} {run_dir}: {e.strerror}") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

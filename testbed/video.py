@@ -11,10 +11,30 @@ from testbed.errors import UserError
 from testbed.tasks import Task
 
 
-def record(agent: Any, task: Task, path: Path, episodes: int = 2, seed: int = 0) -> int:
-    """Render `episodes` deterministic episodes to path (.gif or .mp4); returns the frame count."""
+def check_output(path: Path) -> None:
+    """UserError now, before any evaluating or rendering, if `path` cannot take a video: its extension,
+    an existing file, a missing or read-only folder, an .mp4 without imageio-ffmpeg."""
+    import os
+
     if path.suffix.lower() not in (".gif", ".mp4"):
         raise UserError(f"--video must end in .gif or .mp4, got {path.name!r}")
+    if path.exists():
+        raise UserError(f"--video {path} already exists; it is not overwritten")
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise UserError(f"--video {path}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise UserError(f"--video {path}: the folder {folder} is not writable")
+    if path.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise UserError("--video .mp4 needs `pip install imageio-ffmpeg`; or write a .gif") from None
+
+
+def record(agent: Any, task: Task, path: Path, episodes: int = 2, seed: int = 0) -> int:
+    """Render `episodes` deterministic episodes to path (.gif or .mp4); returns the frame count."""
+    check_output(path)
     env = task.make_env(render_mode="rgb_array")
     frames = []
     try:

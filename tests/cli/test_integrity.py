@@ -147,7 +147,6 @@ def _children(pid):
 
 
 def _alive(pid):
-    import os
 
     try:
         with open(f"/proc/{pid}/stat") as f:
@@ -170,3 +169,25 @@ def test_a_killed_compare_leaves_no_worker_training(tmp_path):
     while any(_alive(w) for w in workers) and time.time() < deadline:
         time.sleep(0.2)
     assert not any(_alive(w) for w in workers)
+
+
+def test_outputs_are_checked_before_the_work(tmp_path):
+    out = tmp_path / "run"
+    assert cli("train", *B, "--epochs", "1", "--out", str(out)).returncode == 0
+    for video, needle in ((tmp_path / "missing" / "v.gif", "does not exist"), (tmp_path / "v.avi", ".gif or .mp4")):
+        res = cli("eval", str(out), "--video", str(video))
+        _assert_clean_error(res, needle)
+        assert "test success" not in res.stdout  # refused before evaluating
+    _assert_clean_error(cli("train", *B, "--epochs", "1", "--out", str(tmp_path / ("x" * 300))), "too long")
+    _assert_clean_error(cli("train", *B, "--epochs", "1", "buffer_size=1e12"), "buffer_size must be <=")
+    import os
+
+    locked = tmp_path / "ro"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if not os.access(locked, os.W_OK):  # root writes anywhere: then read-only folders do not bind
+            _assert_clean_error(cli("train", *B, "--epochs", "1", "--out", str(locked / "r")), "cannot write")
+            _assert_clean_error(cli("eval", str(out), "--video", str(locked / "v.gif")), "not writable")
+    finally:
+        locked.chmod(0o700)
