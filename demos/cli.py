@@ -59,7 +59,8 @@ def collect(
     check_seed(seed)
     policy, name = _expert(t, expert)
     dataset_id = dataset_id or ds.default_id(t, name)
-    ds.refuse_existing(dataset_id)  # before collecting, not after
+    ds.check_store()  # before collecting, not after
+    ds.refuse_existing(dataset_id)
     rng = np.random.default_rng([seed, 3])
 
     def act(o: Obs) -> np.ndarray:

@@ -77,6 +77,18 @@ def check_id(dataset_id: str) -> None:
                         "2+ characters, letters, digits, - and _ (e.g. fetch-push/scripted-v0)")
 
 
+def check_store() -> None:
+    """UserError unless the dataset store is a folder this process can write (checked before collecting)."""
+    root = Path(datasets_path())
+    probe = root
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if root.exists() and not root.is_dir():
+        raise UserError(f"the dataset store {root} is a file, not a folder; set MINARI_DATASETS_PATH to a folder")
+    if not os.access(probe, os.W_OK):
+        raise UserError(f"the dataset store {root} is not writable; set MINARI_DATASETS_PATH to a folder you own")
+
+
 def refuse_existing(dataset_id: str) -> None:
     """UserError if dataset_id is malformed or exists locally: datasets are never overwritten."""
     check_id(dataset_id)

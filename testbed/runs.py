@@ -34,9 +34,9 @@ PACKAGES = ["manipulation-testbed", "torch", "mujoco", "gymnasium", "gymnasium-r
 
 
 def default_run_dir(task: str, agent: str, seed: int, root: str | Path = "runs") -> Path:
-    """runs/<task>__<agent>__<seed>__<timestamp>-<4 hex>: two runs started in the same second differ."""
+    """runs/<task>__<agent>__<seed>__<timestamp>-<8 hex>: two runs started in the same second differ."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path(root) / f"{task}__{agent}__{seed}__{stamp}-{secrets.token_hex(2)}"
+    return Path(root) / f"{task}__{agent}__{seed}__{stamp}-{secrets.token_hex(4)}"
 
 
 LOCK = ".lock"

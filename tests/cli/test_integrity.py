@@ -191,3 +191,24 @@ def test_outputs_are_checked_before_the_work(tmp_path):
             _assert_clean_error(cli("eval", str(out), "--video", str(locked / "v.gif")), "not writable")
     finally:
         locked.chmod(0o700)
+
+
+def test_a_store_that_is_a_file_is_refused_before_collecting(tmp_path):
+    import os
+
+    store = tmp_path / "store"
+    store.write_text("not a folder")
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(store)}
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "testbed.cli", "demos", "collect", "--task", "FetchReach",
+                          "--episodes", "2"], capture_output=True, text=True, env=env, timeout=120)
+    _assert_clean_error(res, "is a file")
+    assert store.read_text() == "not a folder"
+
+
+def test_run_folder_names_started_in_one_second_differ():
+    from testbed.runs import default_run_dir
+
+    assert len({default_run_dir("FetchReach", "ddpg_her", 0) for _ in range(50)}) == 50
