@@ -212,3 +212,15 @@ def test_run_folder_names_started_in_one_second_differ():
     from testbed.runs import default_run_dir
 
     assert len({default_run_dir("FetchReach", "ddpg_her", 0) for _ in range(50)}) == 50
+
+
+def test_model_check_seed_and_hand_edited_config_types(tmp_path):
+    _assert_clean_error(cli("model-check", "--task", "FetchReach", "--model", "mlp", "--seed", "-1",
+                            "--out", str(tmp_path / "m")), "--seed")
+    out = tmp_path / "run"
+    assert cli("train", *B, "--epochs", "1", "--out", str(out)).returncode == 0
+    config = json.loads((out / "config.json").read_text())
+    config["agent_config"]["batch_size"] = "many"
+    (out / "config.json").write_text(json.dumps(config))
+    _assert_clean_error(cli("train", "--resume", str(out), "--epochs", "2"), "batch_size must be a int")
+    _assert_clean_error(cli("eval", str(out), "--episodes", "1"), "batch_size")
