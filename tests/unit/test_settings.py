@@ -68,3 +68,10 @@ def test_agents_command_shows_a_tasks_values():
     assert "8" in line and "named sets (settings=NAME): defaults, baselines" in res.stdout
     res = cli("agents", "--settings", "ddpg_her", "--task", "FetchPush", "--use", "nope")
     assert res.returncode == 2 and "unknown settings 'nope'" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_ddpg_her_ships_tuned_multi_worker_settings_but_not_for_reach():
+    push = resolve("FetchPush", "ddpg_her", 0, [], Budget(epochs=1), Path("unused"))
+    assert push.settings == "tuned" and push.agent_cfg.workers == 8 and push.train_cfg.n_test == 20
+    reach = resolve("FetchReach", "ddpg_her", 0, [], Budget(epochs=1), Path("unused"))
+    assert reach.agent_cfg == OffPolicyConfig() and reach.settings_applied == ()
