@@ -65,8 +65,10 @@ def test_pick_and_place_deviates_by_the_one_substep_lag_only():
 def test_unsupported_tasks_and_bad_shapes_are_refused():
     dmc = [t for t in TASKS.values() if t.family not in ("fetch", "hand")]
     if dmc:
-        with pytest.raises(UserError, match="supports the Fetch and Hand tasks"):
+        with pytest.raises(UserError, match="supports the Fetch and Hand manipulation tasks"):
             MujocoModel(dmc[0])
+    with pytest.raises(UserError, match="not 'HandReach'"):
+        MujocoModel(TASKS["HandReach"])
     model = MujocoModel(TASKS["FetchReach"], MujocoModelConfig(nthread=1))
     with pytest.raises(ValueError, match="step expects states"):
         model.step(torch.zeros(2, 5, dtype=torch.float64), torch.zeros(2, 4))

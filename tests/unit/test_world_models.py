@@ -195,7 +195,7 @@ def _goal_pairs(task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.nd
     d = a.copy()
     d[:300] += rng.normal(size=(300, task.goal_dim)) * 0.2
     d[300:, :3] += rng.normal(scale=task.distance_threshold / 3, size=(300, 3))
-    if task.family == "hand":
+    if task.pose_goal:
         a[:, 3:] = rng.normal(size=(600, 4))
         a[:, 3:] /= np.linalg.norm(a[:, 3:], axis=1, keepdims=True)
         d[:300, 3:] = rng.normal(size=(300, 4))
