@@ -248,18 +248,16 @@ class OffPolicyAgent:
         y = self.td_target(x2, r, self.gamma)
         q = self.nets.critic(x, a)
         critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
-        actor_due = self.actor_due()
+        actor_due, grads = self.actor_due(), None
         if actor_due and self.cfg.same_params:  # the actor's loss through the critic before its step
             actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
-            actor_grads = torch.autograd.grad(actor_loss, list(self.nets.actor.parameters()))
+            grads = torch.autograd.grad(actor_loss, list(self.nets.actor.parameters()))
         self.critic_step(critic_loss)
         losses = {"critic_loss": critic_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item()}
         if actor_due:
-            if self.cfg.same_params:
-                self.actor_step(actor_loss, extra, actor_grads)
-            else:
+            if grads is None:
                 actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
-                self.actor_step(actor_loss, extra)
+            self.actor_step(actor_loss, extra, grads)
             losses["actor_loss"] = actor_loss.detach().item()
         return losses
 

@@ -28,10 +28,11 @@ def cell_steps(preset: Preset, task: str, agent: str, seed: int) -> int:
     return preset.epochs * cycles * workers * run.train_cfg.n_envs * t.horizon
 
 
-def cpu_hours(preset: Preset, task: str, agent: str, seed: int) -> float:
+def cpu_hours(steps: int, task: str, agent: str) -> float:
+    """CPU-hours to train `agent` for `steps` env steps of `task`, at its measured rate."""
     rate = float(RATES.get(agent, RATES["default"]))
     factor = HAND_FACTOR if TASKS[task].family == "hand" else 1.0
-    return cell_steps(preset, task, agent, seed) * factor / rate / 3600.0
+    return steps * factor / rate / 3600.0
 
 
 def print_estimate(preset: Preset, jobs: int, console: Any) -> float:
@@ -41,9 +42,10 @@ def print_estimate(preset: Preset, jobs: int, console: Any) -> float:
     table = Table("task", "agent", "seed", "env steps", "CPU-h", title=f"grid {preset.name}: dry run")
     total = 0.0
     for task, agent, seed in cells(preset):
-        h = cpu_hours(preset, task, agent, seed)
+        steps = cell_steps(preset, task, agent, seed)
+        h = cpu_hours(steps, task, agent)
         total += h
-        table.add_row(task, agent, str(seed), f"{cell_steps(preset, task, agent, seed):,}", f"{h:.2f}")
+        table.add_row(task, agent, str(seed), f"{steps:,}", f"{h:.2f}")
     console.print(table)
     console.print(f"{len(cells(preset))} cells, about {total:.1f} CPU-hours (measured rates at default settings, "
                   f"experiments/rates.toml): about {total / max(1, jobs):.1f} h wall with {jobs} at a time here")

@@ -127,8 +127,10 @@ def _fmt(r: dict, key: str, digits: int = 2) -> str:
     iqm, lo, hi = r[f"{key}_iqm"], r[f"{key}_ci_lo"], r[f"{key}_ci_hi"]
     if iqm is None:
         return "not reached"
-    fmt = (lambda v: "inf" if v is None else f"{v:,.0f}") if digits == 0 else \
-        (lambda v: "inf" if v is None else f"{v:.{digits}f}")
+
+    def fmt(v: float | None) -> str:
+        return "inf" if v is None else f"{v:,.{digits}f}"
+
     return f"{fmt(iqm)} [{fmt(lo)}, {fmt(hi)}]"
 
 

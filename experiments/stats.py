@@ -19,21 +19,26 @@ N_BOOT = 2000
 
 def iqm(scores: np.ndarray) -> float:
     """Interquartile mean of all entries: sorted, int(n/4) cut from each end, the rest averaged."""
-    x = np.sort(np.asarray(scores, np.float64).ravel())
-    cut = int(0.25 * x.size)
-    return float(x[cut: x.size - cut].mean())
+    return float(_iqm_rows(np.asarray(scores, np.float64).reshape(1, -1))[0])
 
 
-def stratified_bootstrap_ci(scores: np.ndarray, stat=iqm, n_boot: int = N_BOOT, seed: int = 0,
+def _iqm_rows(x: np.ndarray) -> np.ndarray:
+    """The IQM of every row of x (R, n) at once. -> (R,)."""
+    x = np.sort(x, axis=1)
+    cut = int(0.25 * x.shape[1])
+    return x[:, cut: x.shape[1] - cut].mean(1)
+
+
+def stratified_bootstrap_ci(scores: np.ndarray, n_boot: int = N_BOOT, seed: int = 0,
                             level: float = 0.95) -> tuple[float, float]:
-    """Percentile interval of stat over resamples of runs within each task. scores (runs, tasks)."""
+    """Percentile interval of the IQM over resamples of runs within each task. scores (runs, tasks)."""
     scores = np.asarray(scores, np.float64)
     if scores.ndim == 1:
         scores = scores[:, None]
     rng = np.random.default_rng(seed)
     n, k = scores.shape
     idx = rng.integers(0, n, size=(n_boot, n, k))  # a resample per task column
-    draws = np.array([stat(np.take_along_axis(scores, i, axis=0)) for i in idx])
+    draws = _iqm_rows(scores[idx, np.arange(k)].reshape(n_boot, n * k))  # all resamples in one sort
     # no interpolation between draws: scores may be inf (a seed that never reached a threshold)
     lo, hi = np.quantile(draws, [(1 - level) / 2, (1 + level) / 2], method="inverted_cdf")
     return float(lo), float(hi)

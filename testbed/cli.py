@@ -118,13 +118,11 @@ def train(
     """Train one agent on one task. Extra arguments `field=value` override config fields
     (`testbed agents --settings AGENT` lists them with their defaults)."""
     from testbed import runs
-    from testbed.train import from_run_dir, resolve
+    from testbed.train import check_budget, from_run_dir, resolve
     from testbed.train import train as run_training
 
     overrides = list(ctx.args) + ([f"demos={demos}"] if demos else [])
-    for label, value in (("epochs", epochs), ("steps", steps)):
-        if value is not None and value < 1:
-            raise UserError(f"--{label} must be >= 1, got {value}")
+    check_budget(Budget(epochs, steps))
     if resume is not None:
         if seed is not None or out is not None:
             raise UserError("--resume continues the run in its own folder with its own seed; drop --seed and --out")

@@ -110,6 +110,13 @@ class Run:
         }
 
 
+def check_budget(budget: Budget) -> None:
+    """UserError unless every given part of the budget (--epochs, --steps) is >= 1."""
+    for label, value in (("epochs", budget.epochs), ("steps", budget.env_steps)):
+        if value is not None and value < 1:
+            raise UserError(f"--{label} must be >= 1, got {value}")
+
+
 def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], budget: Budget,
             run_dir: Path) -> Run:
     """Check every name and number and build the Run; bad input raises UserError."""
@@ -117,9 +124,7 @@ def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], bu
     spec = get_agent(agent_name)
     if not spec.supports(task):
         raise UserError(f"agent {agent_name!r} cannot serve task {task_name!r}")
-    for label, value in (("epochs", budget.epochs), ("steps", budget.env_steps)):
-        if value is not None and value < 1:
-            raise UserError(f"--{label} must be >= 1, got {value}")
+    check_budget(budget)
     choice, overrides = settings_mod.split_choice(overrides)
     shipped = settings_mod.as_overrides(settings_mod.pick(spec.settings_file, task.name, choice))
     parts = split_overrides(shipped + overrides, {"train": TrainConfig, "agent": spec.config_cls})
