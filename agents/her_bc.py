@@ -48,6 +48,8 @@ class HerBCConfig(OffPolicyConfig):
         require_positive(self, "demo_batch_size")
         if self.workers != 1:
             raise ValueError("her_bc draws its own batch composition: workers must be 1")
+        if self.n_step != 1:
+            raise ValueError("her_bc learns from one-step targets: n_step must be 1")
         if self.bc_weight < 0 or self.rl_weight < 0:
             raise ValueError("bc_weight and rl_weight must be >= 0")
 

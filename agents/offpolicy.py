@@ -96,6 +96,9 @@ class OffPolicyConfig:
     """emulated openai/baselines workers: every cycle each worker collects one rollout of n_envs envs into
     its own replay, and every update draws batch_size transitions from each worker's replay (batch_size x
     workers in all), as N MPI workers averaging their gradients do; targets still move once per cycle"""
+    n_step: int = 1
+    """TD targets from n-step returns towards the (relabelled) goal, uncorrected for the exploring policy
+    (multi-step HER, Yang et al. 2021); 1 = one-step targets, baselines"""
     init: str = "torch"
     """weight init: torch (PyTorch's default) or xavier (Xavier-uniform weights, zero biases, as baselines)"""
     same_params: bool = False
@@ -110,7 +113,7 @@ class OffPolicyConfig:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay",
-                         "workers")
+                         "workers", "n_step")
         for name, valid in (("init", INITS), ("norm_goals", ("stored", "her"))):
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}")
@@ -243,9 +246,15 @@ class OffPolicyAgent:
 
     def update(self) -> dict[str, float]:
         """One gradient step on a HER batch (batch_size from every emulated worker); returns losses."""
-        b: Batch = self.replay.sample(self.cfg.batch_size * self.cfg.workers, self.her, self.task.reward, self.rng)
+        n = self.cfg.batch_size * self.cfg.workers
+        discount: float | torch.Tensor = self.gamma
+        if self.cfg.n_step == 1:
+            b: Batch = self.replay.sample(n, self.her, self.task.reward, self.rng)
+        else:
+            b, disc = self.replay.sample_n_step(n, self.her, self.task.reward, self.rng, self.cfg.n_step, self.gamma)
+            discount = torch.from_numpy(disc).to(self.device)
         x, x2, a, r = self.tensors(b)
-        y = self.td_target(x2, r, self.gamma)
+        y = self.td_target(x2, r, discount)
         q = self.nets.critic(x, a)
         critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
         actor_due, grads = self.actor_due(), None

@@ -84,6 +84,18 @@ class EpisodeReplay:
         t = rng.integers(0, self.horizon, size=n)
         return self.gather(ep, t, her, reward_fn, rng)
 
+    def sample_n_step(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator, steps: int,
+                      gamma: float) -> tuple[Batch, np.ndarray]:
+        """As `sample`, with reward the `steps`-step return towards each (relabelled) goal and next_obs the
+        observation to bootstrap from. -> (batch, its bootstrap discount (n,))."""
+        if self.size == 0:
+            raise RuntimeError("sample() on an empty replay buffer")
+        ep = rng.integers(0, self.size, size=n)
+        t = rng.integers(0, self.horizon, size=n)
+        b = self.gather(ep, t, her, reward_fn, rng)
+        ret, boot_obs, discount = self.n_step(ep, t, b.goal, steps, gamma, reward_fn)
+        return b._replace(reward=ret, next_obs=boot_obs), discount
+
     def gather(self, ep: np.ndarray, t: np.ndarray, her: HerConfig, reward_fn: RewardFn,
                rng: np.random.Generator) -> Batch:
         """The transitions at episode slots ep (N,) and steps t (N,), goals relabelled by `her`."""
@@ -182,6 +194,16 @@ class WorkerReplays:
             raise ValueError(f"a batch of {n} does not split evenly over {len(self.parts)} workers")
         batches = [p.sample(per, her, reward_fn, rng) for p in self.parts]
         return Batch(*(np.concatenate(cols) for cols in zip(*batches)))
+
+    def sample_n_step(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator, steps: int,
+                      gamma: float) -> tuple[Batch, np.ndarray]:
+        """EpisodeReplay.sample_n_step, n / workers from every worker's replay."""
+        per, rest = divmod(n, len(self.parts))
+        if rest:
+            raise ValueError(f"a batch of {n} does not split evenly over {len(self.parts)} workers")
+        parts = [p.sample_n_step(per, her, reward_fn, rng, steps, gamma) for p in self.parts]
+        batch = Batch(*(np.concatenate(cols) for cols in zip(*(b for b, _ in parts))))
+        return batch, np.concatenate([d for _, d in parts])
 
     def all_episodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(obs, achieved, desired, actions) of every held episode, workers in turn."""

@@ -156,3 +156,37 @@ def test_device_is_one_run_setting_checked_up_front(tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(UserError, match="no CUDA device"):
             resolve("FetchReach", "ddpg_her", 0, ["device=cuda"], Budget(epochs=1), Path("unused"))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_n_step_targets_sum_the_relabelled_rewards_and_bootstrap_n_steps_later(workers):
+    """reward = sum_k gamma^k r(achieved[t+1+k], goal) over min(n, T - t) steps, next_obs = obs[t + that],
+    discount = gamma^that: checked row by row against the stored episode (obs[..., 0] holds the step)."""
+    rng, n, gamma = np.random.default_rng(3), 3, 0.9
+    dims = (REACH.horizon, REACH.obs_dim, REACH.goal_dim, REACH.act_dim)
+    replay = EpisodeReplay(10_000, *dims) if workers == 1 else WorkerReplays(workers, 10_000, *dims)
+    ep = _episodes(REACH, 1, rng)
+    ep.obs[0, :, 0] = np.arange(REACH.horizon + 1)
+    for w in range(workers):
+        replay.add(ep, w) if workers > 1 else replay.add(ep)
+    b, disc = replay.sample_n_step(512, HerConfig("future", 4), REACH.reward, rng, n, gamma)
+    t = b.obs[:, 0].astype(int)
+    steps = np.minimum(n, REACH.horizon - t)
+    assert (t == REACH.horizon - 1).any() and (steps == n).any()  # cut at the horizon and not
+    np.testing.assert_array_equal(b.next_obs[:, 0], t + steps)
+    np.testing.assert_allclose(disc, gamma**steps, rtol=1e-6)
+    for i in range(0, 512, 37):
+        r = [REACH.reward(ep.achieved[0, t[i] + 1 + k][None], b.goal[i][None])[0] for k in range(steps[i])]
+        assert b.reward[i] == pytest.approx(sum(gamma**k * x for k, x in enumerate(r)), abs=1e-5)
+
+
+def test_n_step_is_an_option_of_the_agent_and_her_bc_refuses_it():
+    agent = OffPolicyAgent(REACH, OffPolicyConfig(n_step=3, n_cycles=1, n_batches=2, batch_size=8), "td3")
+    with Collector(REACH, 2, 0, seed=0) as c:
+        stats = next(agent.learn(c, Budget(epochs=1)))
+    assert np.isfinite(stats.losses["critic_loss"])
+    with pytest.raises(ValueError, match="n_step"):
+        OffPolicyConfig(n_step=0)
+    from agents.her_bc import HerBCConfig
+    with pytest.raises(ValueError, match="n_step must be 1"):
+        HerBCConfig(demos="x", n_step=2)
