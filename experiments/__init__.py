@@ -7,6 +7,7 @@ from typing import Any
 from experiments.estimate import print_estimate
 from experiments.grid import cells, check_cells, collect_demos, prepare, run_grid
 from experiments.presets import PRESETS, Preset, load_grid, make_grid
+from experiments.progress import GridProgress
 from experiments.report import write_report
 from testbed.errors import UserError
 from testbed.registry import COMMANDS, get_agent
@@ -46,27 +47,45 @@ def choose_grid(preset: str, grid: Path | None, tasks: str | None, agents: str |
 
 def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | None, seeds: str,
             steps: int | None, epochs: int | None, overrides: list[str], out: Path | None, jobs: int,
-            dry_run: bool, console: Any) -> Path | None:
+            dry_run: bool, console: Any, backend: str = "local", address: str | None = None) -> Path | None:
     """Run the chosen grid into `out` (default reports/<name>) and write its report; --dry-run estimates only."""
-    from rich.progress import Progress
-
+    if backend not in BACKENDS:
+        raise UserError(f"unknown backend {backend!r}; valid backends: {', '.join(BACKENDS)}")
+    if address and backend != "ray":
+        raise UserError("--address names a Ray cluster: give it with --backend ray")
     chosen = choose_grid(preset, grid, tasks, agents, seeds, steps, epochs, overrides)
     report_dir = out or Path("reports") / chosen.name
     if dry_run:
         check_cells(chosen)
         print_estimate(chosen, jobs, console)
         return None
+    if backend == "ray":
+        from experiments.ray_grid import check_address, import_ray
+
+        import_ray()
+        if address:
+            check_address(address)
     prepare(chosen, report_dir)
     collect_demos(chosen, report_dir)
     todo = cells(chosen)
-    console.print(f"compare {chosen.name}: {len(todo)} runs, {jobs} at a time, into {report_dir}")
-    with Progress(console=console) as progress:
-        bar = progress.add_task("runs", total=len(todo))
-        run_grid(chosen, report_dir, jobs, on_done=lambda c: progress.advance(bar))
+    where = f"on the Ray cluster at {address}" if address else f"{jobs} at a time"
+    where += " on a local Ray instance" if backend == "ray" and not address else ""
+    console.print(f"compare {chosen.name}: {len(todo)} runs, {where}, into {report_dir}")
+    progress = GridProgress(len(todo), console.print)
+    if backend == "ray":
+        from experiments.ray_grid import run_grid_ray
+
+        run_grid_ray(chosen, report_dir, jobs, progress, address)
+    else:
+        run_grid(chosen, report_dir, jobs, progress)
     write_report(chosen, report_dir)
     console.print(f"wrote {report_dir / 'report.md'}, {report_dir / 'success.png'}, {report_dir / 'results.csv'}")
     return report_dir
 
+
+BACKENDS = {"local": "one process per cell on this machine (the default; no Ray needed)",
+            "ray": "one Ray task per cell, on a local instance or a cluster (--address)"}
+"""the grid runners `compare --backend` accepts"""
 
 REGISTERED.update(PRESETS)
 COMMANDS["compare"] = compare

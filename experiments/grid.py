@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import MISSING, asdict, fields
 from pathlib import Path
-from typing import Any
 
 from experiments.presets import Preset
+from experiments.progress import GridProgress
 from testbed.errors import UserError
 from testbed.registry import get_agent
 from testbed.tasks import TASKS
@@ -88,28 +88,56 @@ def collect_demos(preset: Preset, report_dir: Path) -> None:
                     dataset_id=demo_id(task), seed=0)
 
 
-def run_grid(preset: Preset, report_dir: Path, jobs: int, on_done: Any = None) -> None:
-    """Train every cell with `jobs` in parallel; a killed grid resumes where it stopped."""
+def run_grid(preset: Preset, report_dir: Path, jobs: int, progress: GridProgress) -> None:
+    """Train every cell with `jobs` local processes in parallel; a killed grid resumes where it stopped.
+    A cell that fails does not stop the others; the failures are raised together at the end."""
     todo = cells(preset)
     if jobs <= 1:
         for c in todo:
-            _run_cell(*c, preset, cell_dir(report_dir, *c), jobs)
-            if on_done:
-                on_done(c)
+            progress.update(running={c})
+            try:
+                _run_cell(*c, preset, cell_dir(report_dir, *c), jobs)
+                progress.update(done=c)
+            except Exception as e:
+                progress.update(failed=(c, one_line(e)))
+        raise_failures(progress)
         return
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=die_with_parent)
     try:
-        futures = [pool.submit(_run_cell, *c, preset, cell_dir(report_dir, *c), jobs) for c in todo]
-        for f in as_completed(futures):
-            c = f.result()
-            if on_done:
-                on_done(c)
-    except BaseException:  # Ctrl-C, SIGTERM, a failed cell: stop the running cells now (each resumes later)
+        futures = {pool.submit(_run_cell, *c, preset, cell_dir(report_dir, *c), jobs): c for c in todo}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+            for f in finished:
+                if f.exception() is None:
+                    progress.update(done=futures[f])
+                else:
+                    progress.update(failed=(futures[f], one_line(f.exception())))
+            progress.update(running={futures[f] for f in pending if f.running()})
+    except BaseException:  # Ctrl-C, SIGTERM: stop the running cells now (each resumes later)
         for proc in list(getattr(pool, "_processes", {}).values()):
             proc.terminate()
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown()
+    raise_failures(progress)
+
+
+POLL_S = 2.0
+"""seconds between looks at the running cells"""
+
+
+def one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[-1] if text else ''}"
+
+
+def raise_failures(progress: GridProgress) -> None:
+    """One line naming the failed cells (the finished ones stay; a rerun retries only what is missing)."""
+    if progress.failed:
+        (task, agent, seed), why = next(iter(progress.failed.items()))
+        raise UserError(f"{len(progress.failed)} of {progress.total} cells failed, the first {task}/{agent}/seed "
+                        f"{seed} with {why}; the rest finished; rerun the same command to retry the failed ones")
 
 
 def die_with_parent() -> None:

@@ -209,7 +209,10 @@ def compare(
     steps: int | None = typer.Option(None, help="with --tasks: env steps per run"),
     epochs: int | None = typer.Option(None, help="with --tasks: epochs per run (default 50 unless --steps)"),
     out: Path | None = typer.Option(None, help="report folder (default reports/<grid>); an existing one is resumed"),
-    jobs: int = typer.Option(0, help="runs in parallel (0 = one per core)"),
+    jobs: int = typer.Option(0, help="runs in parallel (0 = one per core; with --address the cluster decides)"),
+    backend: str = typer.Option("local", help="local (one process per cell) or ray (pip install -e '.[ray]')"),
+    address: str | None = typer.Option(None, help="with --backend ray: HOST:PORT of a running Ray cluster "
+                                       "(`ray start --head`); --out must then be on a filesystem every node sees"),
     dry_run: bool = typer.Option(False, "--dry-run", help="print the cells and an estimate of CPU-hours; run nothing"),
     list_presets: bool = typer.Option(False, "--list", help="list the presets and exit"),
 ) -> None:
@@ -224,7 +227,8 @@ def compare(
         raise UserError(f"--jobs must be >= 0, got {jobs}")
     COMMANDS["compare"](preset=preset, grid=grid, tasks=tasks, agents=agents, seeds=seeds, steps=steps,
                         epochs=epochs, overrides=list(ctx.args), out=out, jobs=jobs or os.cpu_count() or 1,
-                        dry_run=dry_run, console=console)
+                        dry_run=dry_run, console=console,
+                        backend=backend, address=address)
 
 
 INTERRUPTED = 130

@@ -1,0 +1,63 @@
+"""A grid's progress: cells done, running, failed and queued, and an ETA from the pace so far."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+Cell = tuple[str, str, int]
+
+
+class GridProgress:
+    """Counts a grid's cells by state and prints one line whenever the counts change.
+
+    The ETA assumes the cells still to run take as long as the finished ones did on average, with as many
+    running at once as now: remaining x (elapsed / finished). Until a cell finishes there is no ETA."""
+
+    def __init__(self, total: int, say: Callable[[str], Any], clock: Callable[[], float] = time.monotonic) -> None:
+        self.total, self.say, self.clock = total, say, clock
+        self.start = clock()
+        self.done: set[Cell] = set()
+        self.failed: dict[Cell, str] = {}
+        self.running: set[Cell] = set()
+        self.last = ""
+
+    def update(self, running: set[Cell] | None = None, done: Cell | None = None,
+               failed: tuple[Cell, str] | None = None) -> None:
+        if done is not None:
+            self.done.add(done)
+        if failed is not None:
+            self.failed[failed[0]] = failed[1]
+        if running is not None:
+            self.running = set(running)
+        self.running -= self.done | set(self.failed)
+        line = self.line()
+        if line != self.last:
+            self.say(line)
+            self.last = line
+
+    @property
+    def queued(self) -> int:
+        return self.total - len(self.done) - len(self.failed) - len(self.running)
+
+    def eta_s(self) -> float | None:
+        finished = len(self.done) + len(self.failed)
+        if not finished or finished == self.total:
+            return None
+        return (self.total - finished) * (self.clock() - self.start) / finished
+
+    def line(self) -> str:
+        eta = self.eta_s()
+        when = "" if eta is None else f"; ETA {format_duration(eta)}"
+        return (f"cells: {len(self.done)}/{self.total} done, {len(self.running)} running, "
+                f"{len(self.failed)} failed, {self.queued} queued{when}")
+
+
+def format_duration(seconds: float) -> str:
+    """12 s, 7 min, 3.4 h."""
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
