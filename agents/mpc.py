@@ -40,14 +40,17 @@ def _settings(text: str) -> list[str]:
 class MPCConfig:
     """Receding-horizon planning on a world model."""
 
-    planner: str = "cem"
-    """planner: random, cem, icem, mppi (sampling), or casadi (IPOPT on the mlp model's exact derivatives)"""
+    planner: str = "icem"
+    """planner: random, cem, icem, mppi (sampling), or casadi (IPOPT on the mlp model's exact derivatives).
+    Learned models and the simulator (mpc_oracle) plan with the same planner and settings by default"""
     horizon: int = 10
     """planning horizon in env steps"""
-    population: int = 200
-    """action sequences per planner iteration"""
+    population: int = 32
+    """action sequences per planner iteration (iCEM's first; it decays over the iterations)"""
     iterations: int = 3
     """planner iterations per env step"""
+    elites: int = 8
+    """cheapest sequences the sampling distribution is refitted to (cem, icem; mppi and random have none)"""
     particles: int = 5
     """model rollouts per sequence for a stochastic model (PETS uses 20); deterministic models use 1"""
     shaping: str = "reach"
@@ -69,7 +72,7 @@ class MPCConfig:
     """extra planner config as comma-separated field=value, e.g. elites=20,alpha=0.1"""
 
     def __post_init__(self) -> None:
-        require_positive(self, "horizon", "population", "iterations", "rollouts_per_epoch")
+        require_positive(self, "horizon", "population", "iterations", "elites", "rollouts_per_epoch")
         if self.planner not in (*SAMPLING, CASADI):
             raise ValueError(f"planner must be one of {', '.join((*SAMPLING, CASADI))}, not {self.planner!r}")
         CostConfig(self.particles, self.shaping, self.risk)  # the cost's own checks of its settings
@@ -79,14 +82,11 @@ class MPCConfig:
 
 @dataclass(frozen=True)
 class OracleMPCConfig(MPCConfig):
-    """Planning on the simulator: no model to seed with random data, and a small iCEM population,
-    because every sequence is stepped in MuJoCo (bench/oracle_mpc.py: 10/10 on Push and PickAndPlace)."""
+    """Planning on the simulator: no model to seed with random data; the same planner as the learned
+    models (bench/oracle_mpc.py: 10/10 on Push and PickAndPlace with iCEM 32, 8 elites)."""
 
     # new defaults only: MPCConfig's docstrings describe these fields (field_docs reads the bases)
-    planner: str = "icem"
-    population: int = 32
     random_rollouts: int = 0
-    planner_settings: str = "elites=8"
 
 
 class MPCAgent:
@@ -105,7 +105,7 @@ class MPCAgent:
             raise UserError(f"planner casadi needs the mlp model written as a casadi expression, not {model!r}")
         planner_cls = PLANNERS[cfg.planner][0]
         given = split_overrides(_settings(cfg.planner_settings), {"p": planner_cls})["p"]
-        common = {k: getattr(cfg, k) for k in ("horizon", "population", "iterations")
+        common = {k: getattr(cfg, k) for k in ("horizon", "population", "iterations", "elites")
                   if k in {f.name for f in fields(planner_cls)}}
         self.planner_cfg = build(planner_cls, {**common, **given}, f"planner {cfg.planner}")
         self.planners: list[Any] = []
@@ -156,8 +156,10 @@ class MPCAgent:
     def _transitions(self) -> Transitions:
         obs = np.concatenate([e.obs for e in self.data])  # (N_ep, T+1, D)
         act = np.concatenate([e.actions for e in self.data])
-        d, a = obs.shape[-1], act.shape[-1]
-        return Transitions(obs[:, :-1].reshape(-1, d), act.reshape(-1, a), obs[:, 1:].reshape(-1, d))
+        (n, t), d, a = act.shape[:2], obs.shape[-1], act.shape[-1]
+        # episode ids follow the order of collection, so each keeps its side of the held-out split
+        return Transitions(obs[:, :-1].reshape(-1, d), act.reshape(-1, a), obs[:, 1:].reshape(-1, d),
+                           np.repeat(np.arange(n), t))
 
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
         while not budget.reached(self.epoch, collector.env_steps):

@@ -15,11 +15,14 @@ from torch import Tensor
 
 
 class Transitions(NamedTuple):
-    """N transitions for fitting a dynamics model: obs (N, D), action (N, A), next_obs (N, D)."""
+    """N transitions for fitting a dynamics model: obs (N, D), action (N, A), next_obs (N, D), and
+    optionally the episode each came from, episode (N,) int: ids that stay the same as data grows, so a
+    model can hold whole episodes out of training, the same ones at every refit."""
 
     obs: np.ndarray
     action: np.ndarray
     next_obs: np.ndarray
+    episode: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -62,10 +62,16 @@ def model_check(
     console.print(f"{t.name} {model}: {train.n_steps} transitions collected in {t1 - t0:.1f} s, fitted in "
                   f"{t2 - t1:.1f} s ({stats.epochs} epochs, val loss {stats.val_loss:.4g}, one-step val MSE "
                   f"{stats.val_mse:.4g}); open-loop errors over {errors.starts} starts:")
-    table = Table("k", "obs MSE", "goal error (m)")
-    for k, mse, g in zip(errors.horizon, errors.obs_mse, errors.goal_err):
-        table.add_row(str(int(k)), f"{mse:.4g}", f"{g:.4g}")
+    split = errors.contact_goal_err is not None
+    extra = (f"goal error, contact ({errors.contact_starts})", f"goal error, free ({errors.free_starts})")
+    table = Table("k", "obs MSE", "goal error (m)", *(extra if split else ()))
+    for i, k in enumerate(errors.horizon):
+        cells = [f"{errors.contact_goal_err[i]:.4g}", f"{errors.free_goal_err[i]:.4g}"] if split else []
+        table.add_row(str(int(k)), f"{errors.obs_mse[i]:.4g}", f"{errors.goal_err[i]:.4g}", *cells)
     console.print(table)
+    if split:
+        console.print(f"contact: windows of the held-out episodes in which the object moves (> {dg.MOVED * 1000:.0f} "
+                      "mm in a step); free: the others")
     out.mkdir(parents=True, exist_ok=True)
     dg.write_csv(errors, out / "kstep.csv")
     dg.plot(errors, out / "kstep.png", f"{t.name}, {model}: open-loop error on held-out random episodes")

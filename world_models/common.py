@@ -43,7 +43,7 @@ def require_fraction(cfg: object, name: str) -> None:
 
 def transition_arrays(data: Transitions, obs_dim: int, act_dim: int) -> tuple[Tensor, Tensor]:
     """Checked float32 tensors: inputs x = (obs, clipped action) (N, D+A), targets y = next - obs (N, D)."""
-    obs, action, nxt = (np.asarray(a, np.float64) for a in data)
+    obs, action, nxt = (np.asarray(a, np.float64) for a in data[:3])
     n = obs.shape[0] if obs.ndim == 2 else -1
     if obs.shape != (n, obs_dim) or nxt.shape != (n, obs_dim) or action.shape != (n, act_dim):
         raise ValueError(f"transitions must be obs (N, {obs_dim}), action (N, {act_dim}), next_obs (N, {obs_dim}); "
@@ -62,6 +62,24 @@ def model_inputs(obs: Tensor, action: Tensor, obs_dim: int, act_dim: int, dtype:
         raise ValueError(f"step expects obs (B, {obs_dim}) and action (B, {act_dim}); "
                          f"got {tuple(obs.shape)} and {tuple(action.shape)}")
     return torch.cat([obs.to(dtype), action.to(dtype).clamp(-1.0, 1.0)], dim=1)
+
+
+def split_data(data: Transitions, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Train and validation row indices: by whole episodes when data.episode is given (held_out), else
+    a random split by transition (data without episodes, e.g. toy systems)."""
+    if data.episode is None:
+        return split(len(data.obs), val_fraction, rng)
+    val = held_out(np.asarray(data.episode), val_fraction)
+    return np.flatnonzero(~val), np.flatnonzero(val)
+
+
+def held_out(episode: np.ndarray, val_fraction: float) -> np.ndarray:
+    """Which rows validate: those of every k-th episode (k = round(1 / val_fraction); ids 1, k+1, 2k+1, ...).
+    A rule on the id alone, so an episode is on one side only, and the same side at every refit: nothing
+    validated on is ever trained on later. Episode 0 always trains. (N,) int -> (N,) bool."""
+    if val_fraction <= 0:
+        return np.zeros(episode.shape, bool)
+    return episode % max(2, round(1.0 / val_fraction)) == 1
 
 
 def split(n: int, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

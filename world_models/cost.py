@@ -8,6 +8,8 @@ tsinf propagation (row i uses elite i mod n_elites) a sequence's particles are s
 
 from __future__ import annotations
 
+import functools
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,7 +19,7 @@ from torch import Tensor
 
 from testbed.config import require_positive
 from testbed.protocols import TrajectoryCost, WorldModel
-from testbed.tasks import Task
+from testbed.tasks import Task, make_gym_env
 from world_models import reward as R
 from world_models.rollout import rollout
 
@@ -51,18 +53,50 @@ class CostConfig:
             raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, not {self.shaping!r}")
 
 
-PUSH_OFFSET = 0.03
-"""metres behind the object's centre, seen from the goal, where a gripper that can only push aims"""
+CLEARANCE = 0.01
+"""metres of air between the shut fingers and the object at the reach target"""
+HOVER = 0.06
+"""metres above the object's centre at which the gripper travels until it is behind the object"""
+DESCEND_WITHIN = 0.02
+"""horizontal metres from the spot behind the object inside which the target comes down to the object's height"""
 
 
-def reach_target(task: Task, achieved: Tensor, goal: Tensor) -> Tensor:
-    """Where reach shaping draws the gripper: the object's centre when it can grasp it (PickAndPlace),
-    else PUSH_OFFSET behind it on the line from the goal, so moving towards it pushes the object
-    goalwards (Push, Slide). (..., 3) x (3,) -> (..., 3)."""
+@functools.cache
+def standoff(env_id: str) -> float:
+    """How far behind the object's centre (horizontally) the grip site sits when the shut fingers just clear
+    it: the object's horizontal half-size plus the fingers' largest horizontal half-extent about the grip
+    site, plus CLEARANCE; read from the MuJoCo model of `env_id` (geom object0 and the finger geoms)."""
+    import mujoco
+
+    env = make_gym_env(env_id)
+    env.reset(seed=0)
+    m, d = env.unwrapped.model, env.unwrapped.data
+    grip = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "robot0:grip")][:2]
+    reach = 0.0
+    for g in range(m.ngeom):
+        if "finger" in (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""):
+            corners = np.array(list(itertools.product((-1, 1), repeat=3))) * m.geom_size[g]  # (8, 3)
+            world = d.geom_xpos[g] + corners @ d.geom_xmat[g].reshape(3, 3).T
+            reach = max(reach, float(np.abs(world[:, :2] - grip).max()))
+    obj = m.geom_size[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object0")]
+    env.close()
+    return float(obj[0]) + reach + CLEARANCE  # box: half side; cylinder (Slide's puck): radius
+
+
+def reach_target(task: Task, achieved: Tensor, goal: Tensor, gripper: Tensor) -> Tensor:
+    """Where reach shaping draws the gripper: the object's centre when it can grasp it (PickAndPlace); else
+    behind the object on the horizontal line from the goal, `standoff` from its centre so the fingers sit
+    outside it, and until the gripper is within DESCEND_WITHIN of that spot, HOVER above it, so the way
+    there passes over the object, never through it (Push, Slide; as the scripted expert moves).
+    achieved (..., 3), goal (3,), gripper (..., 3) -> (..., 3)."""
     if task.grasps:
         return achieved
-    away = achieved - goal
-    return achieved + PUSH_OFFSET * away / torch.linalg.vector_norm(away, dim=-1, keepdim=True).clamp(min=1e-6)
+    away = (achieved - goal)[..., :2]
+    away = away / torch.linalg.vector_norm(away, dim=-1, keepdim=True).clamp(min=1e-6)
+    behind = achieved[..., :2] + standoff(task.env_id) * away
+    far = torch.linalg.vector_norm(gripper[..., :2] - behind, dim=-1, keepdim=True)
+    lift = HOVER * torch.sigmoid((far - DESCEND_WITHIN) / 0.0025)  # ~0 within 1 cm, ~HOVER beyond 3 cm
+    return torch.cat([behind, achieved[..., 2:] + lift], dim=-1)
 
 
 def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,
@@ -94,7 +128,8 @@ def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int
         if dense:
             r = r - R.goal_distance(task, ach, goal_t)
         if reach:
-            r = r - torch.linalg.vector_norm(model.gripper(traj[:, 1:]) - reach_target(task, ach, goal_t), dim=-1)
+            grip = model.gripper(traj[:, 1:])
+            r = r - torch.linalg.vector_norm(grip - reach_target(task, ach, goal_t, grip), dim=-1)
         out = -r.sum(1).view(p, n_part).mean(1)
         if cfg.risk and n_part > 1:
             spread = ach.reshape(p, n_part, *ach.shape[1:]).std(1)  # (P, H, G)

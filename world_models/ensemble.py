@@ -32,11 +32,11 @@ from world_models.common import (
     require_choice,
     require_fitted,
     require_fraction,
-    split,
+    split_data,
     step_grad,
     transition_arrays,
 )
-from world_models.normalize import Standardizer
+from world_models.normalize import Standardizer, carry_over
 
 PROPAGATIONS = ("ts1", "tsinf", "mean")
 _ACT = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
@@ -76,9 +76,12 @@ class EnsembleConfig:
     bootstrap: bool = True
     """each member trains on its own resample (with replacement) of the training split"""
     min_std: float = 1e-4
-    """floor of the per-feature std used to standardise inputs and deltas"""
+    """floor of the per-feature std used to standardise the deltas"""
+    min_input_std: float = 1e-2
+    """floor of the per-feature std used to standardise the inputs (see MLPConfig.min_input_std)"""
     warm_start: bool = True
-    """a later fit continues from the current weights (normalisers are refitted); else it restarts"""
+    """a later fit continues from the current weights, carried over exactly to the refitted standardisers;
+    else it restarts"""
 
     def __post_init__(self) -> None:
         require_positive(self, "members", "elites", "hidden", "layers", "batch_size", "max_epochs", "patience")
@@ -87,8 +90,9 @@ class EnsembleConfig:
         require_choice(self, "activation", list(_ACT))
         require_choice(self, "propagation", PROPAGATIONS)
         require_fraction(self, "val_fraction")
-        if self.lr <= 0 or self.min_std <= 0 or self.weight_decay < 0 or self.logvar_penalty < 0:
-            raise ValueError("lr and min_std must be > 0; weight_decay and logvar_penalty >= 0")
+        if self.lr <= 0 or self.min_std <= 0 or self.min_input_std <= 0 or self.weight_decay < 0 \
+                or self.logvar_penalty < 0:
+            raise ValueError("lr, min_std and min_input_std must be > 0; weight_decay and logvar_penalty >= 0")
 
 
 class EnsembleNet(nn.Module):
@@ -174,11 +178,11 @@ class EnsembleModel:
         """Train every member on N transitions; pick the elites by validation MSE."""
         cfg, e = self.cfg, self.cfg.members
         x, y = transition_arrays(data, self.obs_dim, self.act_dim)
-        tr, va = split(len(x), cfg.val_fraction, self.rng)
+        tr, va = split_data(data, cfg.val_fraction, self.rng)
         if self.fitted and not cfg.warm_start:
             self._new_net()
-        self.x_norm = Standardizer.fit(x[tr], cfg.min_std)
-        self.y_norm = Standardizer.fit(y[tr], cfg.min_std)
+            self.fitted = False
+        self.renormalise(x[tr], y[tr])
         xn, yn = self.x_norm(x), self.y_norm(y)
         n_tr = len(tr)
         members_idx = (torch.as_tensor(self.rng.integers(0, n_tr, (e, n_tr))) if cfg.bootstrap
@@ -228,6 +232,20 @@ class EnsembleModel:
             pred, _ = self._forward_elites(x_raw.expand(self.n_elites, -1, -1), grad=False)
             val_mse = float((pred.mean(0) - (y[va] if len(va) else y[tr])).square().mean())
         return FitStats(epochs, train_loss, float(best[self.elite_idx].mean()), val_mse)
+
+    def renormalise(self, x: Tensor, y: Tensor) -> None:
+        """Refit the standardisers on inputs x (N, X) and deltas y (N, D); a fitted ensemble is carried
+        over to them exactly (normalize.carry_over), its log-variances and their bounds shifted too."""
+        new_x, new_y = Standardizer.fit(x, self.cfg.min_input_std), Standardizer.fit(y, self.cfg.min_std)
+        if self.fitted:
+            net = self.net
+            shift = carry_over(net.w[0], net.b[0], net.w[-1], net.b[-1], self.x_norm, new_x, self.y_norm, new_y)
+            with torch.no_grad():
+                net.b[-1][..., self.obs_dim:] += shift
+                net.max_logvar += shift
+                net.min_logvar += shift
+        self.x_norm, self.y_norm = new_x, new_y
+        self._elite_params = None
 
     @torch.no_grad()
     def _val_mse(self, x: Tensor, y: Tensor) -> Tensor:

@@ -327,7 +327,7 @@ class GPModel(GPRegressor):
 
     def fit(self, data: Transitions) -> FitStats:
         """Fit on N transitions: X = (obs, clipped action) (N, D+A), Y = next_obs - obs (N, D)."""
-        obs, action, nxt = (np.asarray(a, np.float64) for a in data)
+        obs, action, nxt = (np.asarray(a, np.float64) for a in data[:3])
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim or action.shape != (len(obs), self.act_dim) \
                 or nxt.shape != obs.shape:
             raise ValueError(f"transitions must be obs (N, {self.obs_dim}), action (N, {self.act_dim}), "

@@ -27,11 +27,11 @@ from world_models.common import (
     require_choice,
     require_fitted,
     require_fraction,
-    split,
+    split_data,
     step_grad,
     transition_arrays,
 )
-from world_models.normalize import Standardizer
+from world_models.normalize import Standardizer, carry_over
 
 
 @dataclass(frozen=True)
@@ -57,16 +57,21 @@ class MLPConfig:
     val_fraction: float = 0.1
     """share of the transitions held out for validation and early stopping, in [0, 1)"""
     min_std: float = 1e-4
-    """floor of the per-feature std used to standardise inputs and deltas"""
+    """floor of the per-feature std used to standardise the deltas"""
+    min_input_std: float = 1e-2
+    """floor of the per-feature std used to standardise the inputs (metres, radians, scaled velocities):
+    a near-constant input (block height, rotation, finger opening on random Push data) is not blown up,
+    so a millimetre's drift in an open-loop rollout stays a small input"""
     warm_start: bool = True
-    """a later fit continues from the current weights (normalisers are refitted); else it restarts"""
+    """a later fit continues from the current weights, carried over exactly to the refitted standardisers;
+    else it restarts"""
 
     def __post_init__(self) -> None:
         require_positive(self, "hidden", "layers", "batch_size", "max_epochs", "patience")
         require_choice(self, "activation", list(ACTIVATIONS))
         require_fraction(self, "val_fraction")
-        if self.lr <= 0 or self.min_std <= 0 or self.weight_decay < 0:
-            raise ValueError("lr and min_std must be > 0 and weight_decay >= 0")
+        if self.lr <= 0 or self.min_std <= 0 or self.min_input_std <= 0 or self.weight_decay < 0:
+            raise ValueError("lr, min_std and min_input_std must be > 0 and weight_decay >= 0")
 
 
 def build_net(inp: int, out: int, cfg: MLPConfig, generator: torch.Generator) -> nn.Sequential:
@@ -110,11 +115,11 @@ class MLPModel:
         """Train on N transitions (obs (N, D), action (N, A), next_obs (N, D)); returns the fit's figures."""
         cfg = self.cfg
         x, y = transition_arrays(data, self.obs_dim, self.act_dim)
-        tr, va = split(len(x), cfg.val_fraction, self.rng)
+        tr, va = split_data(data, cfg.val_fraction, self.rng)
         if self.fitted and not cfg.warm_start:
             self.net = build_net(self.obs_dim + self.act_dim, self.obs_dim, cfg, self.generator)
-        self.x_norm = Standardizer.fit(x[tr], cfg.min_std)
-        self.y_norm = Standardizer.fit(y[tr], cfg.min_std)
+            self.fitted = False
+        self.renormalise(x[tr], y[tr])
         xn, yn = self.x_norm(x), self.y_norm(y)
         x_tr, y_tr = xn[tr], yn[tr]
         x_va, y_va = (xn[va], yn[va]) if len(va) else (x_tr, y_tr)
@@ -145,6 +150,15 @@ class MLPModel:
             pred = self.y_norm.inverse(self.net(x_va))
             val_mse = float((pred - (y[va] if len(va) else y[tr])).square().mean())
         return FitStats(epochs, train_loss, best, val_mse)
+
+    def renormalise(self, x: Tensor, y: Tensor) -> None:
+        """Refit the standardisers on inputs x (N, D+A) and deltas y (N, D); a fitted net is carried over
+        to them exactly (normalize.carry_over), so it predicts what it did before."""
+        new_x, new_y = Standardizer.fit(x, self.cfg.min_input_std), Standardizer.fit(y, self.cfg.min_std)
+        if self.fitted:
+            first, last = self.net[0], self.net[-1]
+            carry_over(first.weight.T, first.bias, last.weight.T, last.bias, self.x_norm, new_x, self.y_norm, new_y)
+        self.x_norm, self.y_norm = new_x, new_y
 
     # prediction ---------------------------------------------------------------------------------
     def predict_delta(self, obs: Tensor, action: Tensor) -> Tensor:

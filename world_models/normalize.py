@@ -54,3 +54,25 @@ class Standardizer:
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> Standardizer:
         return cls(torch.as_tensor(state["mean"]), torch.as_tensor(state["std"]))
+
+
+@torch.no_grad()
+def carry_over(first_w: Tensor, first_b: Tensor, last_w: Tensor, last_b: Tensor, old_x: Standardizer,
+               new_x: Standardizer, old_y: Standardizer, new_y: Standardizer) -> Tensor:
+    """Rewrite, in place, a network's first and last affine layers (as z @ w + b) so that under the new
+    input and target standardisers it computes exactly the function, in data units, it computed under
+    the old ones: a warm start after a refit of the standardisers then starts from the model it had.
+
+    first_w (..., X, H), first_b (..., H) or (..., 1, H); last_w (..., H, Y'), last_b likewise, whose first
+    Y = new_y.dim columns are the standardised target. Returns the shift to add to standardised
+    log-variances, 2 log(old std / new std) (Y,), for a network that also predicts them."""
+    # input: z_old = (x - m_old) / s_old = z_new * s_new / s_old + (m_new - m_old) / s_old
+    shift = (new_x.mean - old_x.mean) / old_x.std
+    first_b += torch.einsum("x,...xh->...h", shift, first_w).reshape(first_b.shape)
+    first_w *= (new_x.std / old_x.std)[:, None]
+    # target: y = z_old * s_old + m_old = z_new * s_new + m_new
+    y = new_y.dim
+    scale = old_y.std / new_y.std
+    last_w[..., :y] *= scale
+    last_b[..., :y] = (last_b[..., :y] * old_y.std + old_y.mean - new_y.mean) / new_y.std
+    return 2.0 * scale.log()

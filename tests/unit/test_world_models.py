@@ -3,10 +3,12 @@ the planning cost prefers progress, and bad input gets clear errors."""
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import pytest
 import torch
 
+from testbed.collect import Collector
 from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import TASKS, Task
@@ -14,8 +16,8 @@ from tests.helpers import cli
 from world_models import diagnostics as dg
 from world_models import reward as R
 from world_models.cli import model_check
-from world_models.common import NotFittedError
-from world_models.cost import PUSH_OFFSET, CostConfig, make_cost, reach_target
+from world_models.common import NotFittedError, split_data
+from world_models.cost import CLEARANCE, HOVER, CostConfig, make_cost, reach_target, standoff
 from world_models.ensemble import EnsembleConfig, EnsembleModel
 from world_models.gp import GPConfig, GPModel, GPRegressor, rbf
 from world_models.ground_truth import MujocoModel, MujocoModelConfig, state_of
@@ -243,6 +245,30 @@ def test_cost_prefers_moving_the_gripper_towards_the_goal():
 
 
 
+@pytest.mark.parametrize("name", ["FetchPush", "FetchSlide"])
+def test_the_reach_target_sits_outside_the_objects_contact_zone(name):
+    """The shut fingers at the target clear the object: its horizontal distance from the object's centre is
+    the object's half-size plus the fingers' half-extent (both read from the MuJoCo model) plus clearance;
+    the gripper travels above the object's height until it is behind it, then comes down."""
+    task = TASKS[name]
+    m = task.make_env().unwrapped.model
+    obj_half = m.geom_size[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object0")][0]
+    fingers = standoff(task.env_id) - obj_half - CLEARANCE  # the shut fingers' reach about the grip site
+    assert obj_half == 0.025 and 0.0137 <= fingers < 0.02  # the scripted expert's measured half-extents: 1.37-1.49 cm
+    rng = np.random.default_rng(0)
+    shift = torch.tensor(rng.uniform(-0.1, 0.1, (64, 3)) * [1, 1, 0], dtype=torch.float32)
+    obj = torch.tensor([1.3, 0.75, 0.425]) + shift
+    goal = torch.tensor([1.3, 0.75, 0.425])
+    target = reach_target(task, obj, goal, obj)  # a gripper at the object itself: not yet behind it
+    horizontal = torch.linalg.vector_norm((target - obj)[:, :2], dim=-1)
+    assert torch.allclose(horizontal, torch.full((64,), standoff(task.env_id), dtype=horizontal.dtype))
+    assert torch.allclose(target[:, 2] - obj[:, 2], torch.full((64,), HOVER), atol=1e-3)  # over, not through
+    behind = target.clone()
+    behind[:, 2] = obj[:, 2]
+    low = reach_target(task, obj, goal, behind)  # the gripper is behind it: the target comes down
+    assert torch.allclose(low, behind, atol=1e-4)
+
+
 def test_reach_shaping_leads_the_gripper_to_the_object_before_it_moves():
     task = TASKS["FetchPush"]
     model = MujocoModel(task, MujocoModelConfig(nthread=2))
@@ -250,9 +276,9 @@ def test_reach_shaping_leads_the_gripper_to_the_object_before_it_moves():
     obs, _ = env.reset(seed=2)
     grip, obj, goal = obs["observation"][:3], obs["achieved_goal"], obs["desired_goal"]
     torch.testing.assert_close(model.gripper(torch.as_tensor(state_of(env))), torch.tensor(grip, dtype=torch.float64))
-    target = reach_target(task, torch.tensor(obj), torch.tensor(goal)).numpy()
-    assert np.isclose(np.linalg.norm(target - obj), PUSH_OFFSET)  # behind the object, seen from the goal
-    assert np.linalg.norm(target - goal) > np.linalg.norm(obj - goal)
+    target = reach_target(task, torch.tensor(obj), torch.tensor(goal), torch.tensor(grip)).numpy()
+    assert np.isclose(np.linalg.norm((target - obj)[:2]), standoff(task.env_id))  # behind it, seen from the goal
+    assert np.linalg.norm((target - goal)[:2]) > np.linalg.norm((obj - goal)[:2])
     h = 3  # too short to touch the object: it stays where it is
     seqs = np.zeros((2, h, 4), np.float32)
     towards = (target - grip) / np.linalg.norm(target - grip)
@@ -262,7 +288,8 @@ def test_reach_shaping_leads_the_gripper_to_the_object_before_it_moves():
     assert abs(float(dense[0] - dense[1])) < 1e-6  # the object did not move: dense shaping cannot tell them apart
     assert reach[0] < reach[1] - 0.05
     pick = TASKS["FetchPickAndPlace"]  # a gripper that can grasp aims at the object's centre
-    torch.testing.assert_close(reach_target(pick, torch.tensor(obj), torch.tensor(goal)), torch.tensor(obj))
+    torch.testing.assert_close(reach_target(pick, torch.tensor(obj), torch.tensor(goal), torch.tensor(grip)),
+                               torch.tensor(obj))
     flat = MLPModel(task, seed=0)  # flat observations hold the gripper in task.gripper_slice
     flat_obs = torch.as_tensor(obs["observation"])
     torch.testing.assert_close(flat.gripper(flat_obs), flat_obs[:3])
@@ -382,3 +409,59 @@ def test_model_check_cli_writes_the_table_and_refuses_bad_input(tmp_path):
         with pytest.raises(UserError, match=message):
             model_check(**{**base, **change})
     assert not (tmp_path / "new").exists()
+
+
+def test_validation_holds_out_whole_episodes_never_trained_on_later():
+    """Episodes 1, 11, 21, ... validate (val_fraction 0.1); every row of an episode is on one side; as data
+    grow, what validated still validates and what trained still trains."""
+    t = 50
+    sides = []
+    for n_ep in (2, 25, 40):
+        ep = np.repeat(np.arange(n_ep), t)
+        data = Transitions(np.zeros((n_ep * t, 2)), np.zeros((n_ep * t, 1)), np.zeros((n_ep * t, 2)), ep)
+        tr, va = split_data(data, 0.1, np.random.default_rng(0))
+        assert len(tr) + len(va) == n_ep * t and not set(ep[tr]) & set(ep[va])
+        sides.append((set(ep[tr]), set(ep[va])))
+    assert sides[0] == ({0}, {1}) and sides[1][1] == {1, 11, 21}
+    for (tr0, va0), (tr1, va1) in zip(sides, sides[1:]):
+        assert va0 <= va1 and tr0 <= tr1
+    task = TASKS["FetchPush"]  # the agents' and the CLI's transitions carry the episode ids
+    with Collector(task, 2, 0, seed=0) as c:
+        eps = c.rollout(lambda o: np.zeros((2, 4), np.float32))
+    model = MLPModel(task, seed=0)
+    np.testing.assert_array_equal(dg.transitions(model, eps).episode, np.repeat([0, 1], task.horizon))
+
+
+@pytest.mark.parametrize("kind", ["mlp", "ensemble"])
+def test_a_refit_of_the_standardisers_keeps_what_the_model_predicts(kind):
+    """Warm start after new data: the standardisers change, the carried-over weights predict the same."""
+    model = (MLPModel(TOY, MLPConfig(hidden=32, layers=2, max_epochs=5), seed=0) if kind == "mlp" else
+             EnsembleModel(TOY, EnsembleConfig(members=3, elites=2, hidden=32, layers=2, max_epochs=5), seed=0))
+    model.fit(toy_data(300, 0))
+    probe = toy_data(50, 1)
+    obs, act = t32(probe.obs), t32(probe.action)
+    before = model.predict(obs, act) if kind == "ensemble" else (model.step(obs, act),)
+    other = toy_data(300, 2, scale=3.0)  # three times the spread, so every mean and std moves
+    x = torch.as_tensor(np.concatenate([other.obs, other.action], 1), dtype=torch.float32)
+    y = torch.as_tensor(other.next_obs - other.obs, dtype=torch.float32)
+    old_std = model.x_norm.std.clone()
+    model.renormalise(x + 0.5, y * 2.0)
+    assert not torch.allclose(model.x_norm.std, old_std)
+    after = model.predict(obs, act) if kind == "ensemble" else (model.step(obs, act),)
+    for b, a in zip(before, after):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_kstep_errors_split_contact_windows_from_free_motion():
+    """On Push, windows in which the block moves are scored apart from the rest: the model errs more there."""
+    task = TASKS["FetchPush"]
+    train, test = dg.collect_random(task, 30, seed=0), dg.collect_random(task, 12, seed=1)
+    model = MLPModel(task, MLPConfig(max_epochs=30), seed=0)
+    model.fit(dg.transitions(model, train))
+    e = dg.kstep_errors(model, test, horizon=5)
+    moved = np.linalg.norm(np.diff(test.achieved, axis=1), axis=-1) > dg.MOVED  # (N, T) steps moving the block
+    assert moved.any() and e.contact_starts > 0 and e.free_starts > e.contact_starts
+    assert e.contact_goal_err[0] > 2 * e.free_goal_err[0]  # contact is where the model is wrong
+    reach = MLPModel(TASKS["FetchReach"], MLPConfig(max_epochs=2), seed=0)  # no object: no split
+    reach.fit(dg.transitions(reach, dg.collect_random(TASKS["FetchReach"], 2, seed=0)))
+    assert dg.kstep_errors(reach, dg.collect_random(TASKS["FetchReach"], 1, seed=1), 3).contact_goal_err is None
