@@ -8,6 +8,7 @@ from agents.dapg import DAPGAgent, DAPGConfig
 from agents.ddpgfd import DDPGfDAgent, DDPGfDConfig
 from agents.her_bc import HerBCAgent, HerBCConfig
 from agents.mpc import MPCAgent, MPCConfig, OracleMPCConfig
+from agents.mpc_value import MPCValueAgent, MPCValueConfig
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from agents.pilco import PILCO_SPEC
 from agents.ppo import PPOAgent, PPOConfig
@@ -47,6 +48,9 @@ for _spec in [
               MPCConfig, _mpc("mlp")),
     AgentSpec("mpc_ensemble", "model-based", "PETS: MPC (CEM) on a probabilistic ensemble with trajectory sampling",
               MPCConfig, _mpc("ensemble")),
+    AgentSpec("mpc_value", "model-based", "MPC (iCEM) on a learned ensemble, plans scored by reward + a HER critic's "
+              "value at the horizon, warm-started by the actor (TD-MPC/LOOP style)", MPCValueConfig,
+              lambda task, cfg, seed: MPCValueAgent(task, cfg, seed)),
     AgentSpec("mpc_oracle", "model-based", "MPC (CEM) on the MuJoCo simulator itself: the upper bound of planning",
               OracleMPCConfig, _mpc("mujoco"), needs_states=True),
 ]:

@@ -270,6 +270,9 @@ class OffPolicyAgent:
             losses["actor_loss"] = actor_loss.detach().item()
         return losses
 
+    def after_cycle(self, sums: dict[str, float], counts: dict[str, int]) -> None:
+        """A hook after every cycle's updates (mpc_value refits its model here); adds to the epoch's losses."""
+
     def pretrain(self) -> None:
         """Updates before the first rollout; none here (DDPGfD pretrains on its demos)."""
 
@@ -310,6 +313,7 @@ class OffPolicyAgent:
                         self.rule.move_targets(self.nets, self.targets, self.cfg.polyak)
                 if not every:
                     self.rule.move_targets(self.nets, self.targets, self.cfg.polyak)
+                self.after_cycle(sums, counts)
             self.epoch += 1
             yield EpochStats(
                 epoch=self.epoch,

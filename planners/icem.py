@@ -94,6 +94,14 @@ class ICEM(SamplingPlanner):
         self._scales = coloured_scales(cfg.horizon, cfg.beta)
         self.n_keep = int(cfg.keep_elites * cfg.elites)
         self._elites: Tensor | None = None  # (K, H, A) of the last plan, cheapest first
+        self._proposals: Tensor | None = None  # (M, H, A) to evaluate in the next plan's first iteration
+
+    def propose(self, seqs: Tensor) -> None:
+        """Sequences (M, H, A) from elsewhere (e.g. a policy rolled out in the model) to be scored beside
+        the samples of the next plan's first iteration (TD-MPC / LOOP warm starts)."""
+        if seqs.ndim != 3 or tuple(seqs.shape[1:]) != self.shape:
+            raise ValueError(f"proposals must be (M, {self.shape[0]}, {self.shape[1]}), got {tuple(seqs.shape)}")
+        self._proposals = seqs.float().clamp(-1.0, 1.0)
 
     def populations(self) -> list[int]:
         """Fresh samples drawn in each iteration (kept elites and the mean come on top)."""
@@ -103,6 +111,7 @@ class ICEM(SamplingPlanner):
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         self._elites = None
+        self._proposals = None
 
     def carried_elites(self) -> Tensor | None:
         """(n_keep, H, A): the last plan's best elites shifted by one step, evaluated first next plan."""
@@ -123,6 +132,9 @@ class ICEM(SamplingPlanner):
             parts = [torch.addcmul(mean, std, noise).clamp_(-1.0, 1.0)]
             if kept is not None:
                 parts.append(kept)
+            if i == 0 and self._proposals is not None:
+                parts.append(self._proposals)
+                self._proposals = None
             if i == len(sizes) - 1:
                 parts.append(mean[None])
             samples = torch.cat(parts)

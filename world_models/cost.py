@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -101,9 +102,13 @@ def reach_target(task: Task, achieved: Tensor, goal: Tensor, gripper: Tensor) ->
 
 def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,
               shaping: str = CostConfig.shaping, generator: torch.Generator | None = None,
-              risk: float = CostConfig.risk) -> TrajectoryCost:
+              risk: float = CostConfig.risk, gamma: float = 1.0,
+              terminal: Callable[[Tensor], Tensor] | None = None) -> TrajectoryCost:
     """The cost closure for planning from `obs` (D,) (a simulator state for the mujoco model)
     towards `goal` (G,); see the module docstring and CostConfig for particles, shaping and risk.
+    With `terminal` (predicted obs (B, D) -> value (B,), e.g. a learned critic) the score of a sequence is
+    sum_t gamma^t r_t + gamma^H terminal(obs_H), as TD-MPC and LOOP score their plans (gamma 1 and no
+    terminal: the plain sum of rewards).
 
     A model whose `deterministic` attribute is true (mlp, mujoco, gp with step_mode mean, ensemble
     with propagation mean) gives identical particles, so it is rolled out once per sequence."""
@@ -130,7 +135,13 @@ def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int
         if reach:
             grip = model.gripper(traj[:, 1:])
             r = r - torch.linalg.vector_norm(grip - reach_target(task, ach, goal_t, grip), dim=-1)
-        out = -r.sum(1).view(p, n_part).mean(1)
+        h = r.shape[1]
+        if gamma != 1.0:
+            r = r * gamma ** torch.arange(h, dtype=r.dtype)
+        score = r.sum(1)
+        if terminal is not None:
+            score = score + gamma**h * terminal(traj[:, -1]).to(score.dtype)
+        out = -score.view(p, n_part).mean(1)
         if cfg.risk and n_part > 1:
             spread = ach.reshape(p, n_part, *ach.shape[1:]).std(1)  # (P, H, G)
             out = out + cfg.risk * torch.linalg.vector_norm(spread, dim=-1).sum(1)

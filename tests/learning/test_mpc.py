@@ -51,3 +51,18 @@ def test_bad_planner_and_model_settings_are_one_line_errors(tmp_path, overrides,
 def test_casadi_planner_needs_the_mlp_model(tmp_path):
     with pytest.raises(UserError, match="casadi needs the mlp"):
         train(resolve("FetchReach", "mpc_ensemble", 0, ["planner=casadi"], Budget(epochs=1), tmp_path / "r"))
+
+
+def test_mpc_value_reaches_fetch_reach_goals_within_2000_steps(tmp_path):
+    """Plans on the learned ensemble scored with the HER critic's value at the horizon, actor proposals."""
+    rows = _train("mpc_value", tmp_path, 2000, "n_test=10")
+    assert max(r["test_success_rate"] for r in rows) >= 0.8, rows
+    fits = [r["model_val_mse"] for r in rows if "model_val_mse" in r]  # epochs with a refit (every 25 cycles)
+    assert fits and fits[-1] < 1e-3 and rows[-1]["env_steps"] <= 2000
+
+
+def test_mpc_value_refuses_what_it_cannot_plan_with(tmp_path):
+    for bad, needle in ((["rule=sac"], "rule must be one of ddpg, td3"), (["model=gp"], "ensemble or mlp"),
+                        (["workers=2"], "workers must be 1"), (["proposals=0"], "proposals")):
+        with pytest.raises((UserError, ValueError), match=needle):
+            resolve("FetchReach", "mpc_value", 0, bad, Budget(epochs=1), tmp_path / "r")

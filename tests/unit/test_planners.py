@@ -421,3 +421,21 @@ def test_casadi_wall_time_limit_counts_as_a_failure_and_bad_shapes_are_refused()
     assert planner.failures == 1 and "WallTime" in planner.last.status
     with pytest.raises(ValueError, match="x0 and goal must have shapes"):
         planner.plan(np.zeros(3), np.zeros(2))
+
+
+def test_icem_scores_proposed_sequences_in_its_first_iteration():
+    """A proposal at the cost's minimum, which a small population of samples does not find, is planned."""
+    from planners.icem import ICEM, ICEMConfig
+
+    target = torch.linspace(-0.9, 0.9, 5 * 2).view(5, 2)
+
+    def cost(seqs):
+        return (seqs - target).square().sum((1, 2))
+
+    cfg = ICEMConfig(horizon=5, population=8, elites=2, iterations=2)
+    plain, proposed = ICEM(cfg, 2, seed=0), ICEM(cfg, 2, seed=0)
+    proposed.propose(target[None])
+    assert cost(torch.as_tensor(plain.plan(cost))[None]) > 0.5
+    np.testing.assert_allclose(proposed.plan(cost), target.numpy(), atol=1e-6)
+    with pytest.raises(ValueError, match="proposals must be"):
+        proposed.propose(torch.zeros(5, 2))

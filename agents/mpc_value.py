@@ -1,0 +1,190 @@
+"""mpc_value: MPC on a learned dynamics model with a learned terminal value (TD-MPC / LOOP style).
+
+An off-policy actor-critic with HER (DDPG or TD3, agents/offpolicy.py, its cycles and updates unchanged)
+learns from the real transitions; a world model (ensemble by default) is refitted on the same replay
+every `refit_every` cycles. Once the model is fitted, every action comes from an iCEM plan per env: a
+sequence is scored by its H-step model rollout's (shaped) task reward plus gamma^H times the critic's
+value Q(s_H, pi(s_H), g) at the end (world_models.cost.make_cost with a terminal), and every plan also
+scores `proposals` sequences of the actor rolled out in the model (one clean, the rest with noise). While
+exploring, the planned action gets the actor's exploration (Gaussian noise_eps, random_eps uniform
+actions). Before the first fit the actor acts, as in ddpg_her.
+Shapes: D observation, G goal, A action, H planning horizon, M proposals.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from agents.mpc import _settings
+from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from planners.icem import ICEM, ICEMConfig
+from testbed.config import build, require_positive, split_overrides
+from testbed.errors import UserError
+from testbed.protocols import Transitions
+from testbed.tasks import Task
+from testbed.types import Obs
+from world_models.cost import CostConfig, make_cost
+from world_models.registry import get_model
+
+RULES = ("ddpg", "td3")
+"""critics with a deterministic actor, whose value at the horizon is Q(s, pi(s))"""
+
+
+@dataclass(frozen=True)
+class MPCValueConfig(OffPolicyConfig):
+    """ddpg_her's settings for the actor-critic, plus the model and the planner."""
+
+    rule: str = "ddpg"
+    """the actor-critic learning the terminal value: ddpg or td3"""
+    model: str = "ensemble"
+    """world model planned on: ensemble (PETS) or mlp"""
+    model_settings: str = "members=5,elites=3,max_epochs=25"
+    """model config as comma-separated field=value"""
+    refit_every: int = 25
+    """cycles between refits of the model on the whole replay (a cycle is one rollout of every env)"""
+    horizon: int = 5
+    """planning horizon H in env steps; the critic scores what lies beyond"""
+    population: int = 32
+    """iCEM's first population"""
+    iterations: int = 3
+    """iCEM iterations per plan"""
+    elites: int = 8
+    """iCEM elites"""
+    proposals: int = 8
+    """actor rollouts in the model scored in every plan (one without noise)"""
+    proposal_noise: float = 0.2
+    """std of the Gaussian noise on the noisy proposals' actions"""
+    particles: int = 1
+    """model rollouts per sequence (a stochastic model's spread); 1 is fastest"""
+    shaping: str = "reach"
+    """the planning reward: none, dense or reach (world_models.cost.CostConfig)"""
+    value_weight: float = 1.0
+    """weight of the critic's value at the horizon (0: plain MPC on the shaped reward)"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.rule not in RULES:
+            raise ValueError(f"rule must be one of {', '.join(RULES)}, got {self.rule!r}")
+        if self.model not in ("ensemble", "mlp"):
+            raise ValueError(f"model must be ensemble or mlp, got {self.model!r}")
+        require_positive(self, "refit_every", "horizon", "population", "iterations", "elites", "proposals")
+        CostConfig(self.particles, self.shaping)
+        if not self.proposal_noise >= 0 or not self.value_weight >= 0:
+            raise ValueError("proposal_noise and value_weight must be >= 0")
+        if self.workers != 1:
+            raise ValueError("mpc_value plans for one replay: workers must be 1")
+
+
+class MPCValueAgent(OffPolicyAgent):
+    """An actor-critic with HER whose actions, once its model is fitted, come from value-scored plans."""
+
+    def __init__(self, task: Task, cfg: MPCValueConfig, seed: int = 0) -> None:
+        if task.goal_dim == 0:
+            raise UserError(f"mpc_value plans towards goals; {task.name} has none")
+        super().__init__(task, cfg, cfg.rule, seed)
+        self.cfg: MPCValueConfig = cfg
+        spec = get_model(cfg.model)
+        model_cfg = build(spec.config_cls, split_overrides(_settings(cfg.model_settings), {"m": spec.config_cls})["m"],
+                          f"model {cfg.model}")
+        self.model = spec.make(task, model_cfg, seed)
+        self.planner_cfg = ICEMConfig(horizon=cfg.horizon, population=cfg.population, iterations=cfg.iterations,
+                                      elites=cfg.elites)
+        self.planners: list[ICEM] = []
+        self.gen = torch.Generator().manual_seed(seed + 1)
+        self.fitted = False
+        self.cycles = 0
+        self._t = 0  # steps into the current rollout: planners restart with every episode
+
+    # acting -----------------------------------------------------------------------------------
+    def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
+        b = obs["desired_goal"].shape[0]
+        episode_start = self._t % self.task.horizon == 0
+        self._t += 1
+        if not self.fitted:
+            return super().act(obs, explore=explore)
+        if len(self.planners) != b:
+            self.planners = [ICEM(self.planner_cfg, self.task.act_dim, self.seed_of(i)) for i in range(b)]
+        elif episode_start:
+            for p in self.planners:
+                p.reset()
+        actions = np.zeros((b, self.task.act_dim), np.float32)
+        proposals = self.proposals(obs["observation"], obs["desired_goal"])
+        for i, planner in enumerate(self.planners):
+            start, goal = obs["observation"][i], obs["desired_goal"][i]
+            planner.propose(proposals[i])
+            cost = make_cost(self.model, self.task, start, goal, self.cfg.particles, self.cfg.shaping, self.gen,
+                             gamma=self.gamma, terminal=lambda s, g=goal: self.cfg.value_weight * self.value(s, g))
+            actions[i] = planner.plan(cost)[0]
+        if explore:
+            actions = np.clip(actions + self.cfg.noise_eps * self.rng.standard_normal(actions.shape), -1.0, 1.0)
+            take = self.rng.random((b, 1)) < self.cfg.random_eps
+            actions = np.where(take, self.rng.uniform(-1.0, 1.0, actions.shape), actions)
+        return actions.astype(np.float32)
+
+    def seed_of(self, env: int) -> int:
+        return int(self.rng.integers(2**31)) + env
+
+    def _inputs_t(self, obs: Tensor, goal: np.ndarray) -> Tensor:
+        """Normalised actor/critic inputs for predicted observations (B, D) and a goal (G,) or goals (B, G)
+        -> (B, D+G)."""
+        o = obs.detach().cpu().numpy()
+        return self._inputs(o, np.broadcast_to(goal, (o.shape[0], goal.shape[-1])))
+
+    @torch.no_grad()
+    def value(self, obs: Tensor, goal: np.ndarray) -> Tensor:
+        """The critic's value of predicted observations under the actor: min over critics of Q(s, pi(s), g), (B,)."""
+        x = self._inputs_t(obs, goal)
+        return self.nets.critic(x, self.nets.actor(x)).min(0).values.cpu()
+
+    @torch.no_grad()
+    def proposals(self, starts: np.ndarray, goals: np.ndarray) -> Tensor:
+        """The actor rolled out in the model for H steps, M times from each of the starts (B, D) towards its
+        goal (B, G), all envs in one batch: (B, M, H, A); proposal 0 of each without noise, the others with
+        proposal_noise on every action."""
+        m, h, b = self.cfg.proposals, self.cfg.horizon, starts.shape[0]
+        s = torch.as_tensor(starts, dtype=torch.float32).repeat_interleave(m, dim=0)  # (B * M, D)
+        g = np.repeat(goals, m, axis=0)
+        clean = torch.arange(b * m) % m == 0
+        seq = []
+        for _ in range(h):
+            a = self.nets.actor(self._inputs_t(s, g)).cpu()
+            noise = self.cfg.proposal_noise * torch.randn(a.shape, generator=self.gen)
+            a = (a + noise * ~clean[:, None]).clamp(-1.0, 1.0)
+            seq.append(a)
+            s = self.model.step(s, a, self.gen).float()
+        return torch.stack(seq, dim=1).view(b, m, h, -1)
+
+    # learning ---------------------------------------------------------------------------------
+    def after_cycle(self, sums: dict[str, float], counts: dict[str, int]) -> None:
+        """Refit the model on the whole replay every refit_every cycles (and at the first cycle)."""
+        self.cycles += 1
+        if self.fitted and self.cycles % self.cfg.refit_every:
+            return
+        stats = self.model.fit(self.transitions())
+        self.fitted = True
+        for k, v in (("model_val_mse", stats.val_mse), ("model_epochs", float(stats.epochs))):
+            sums[k] = sums.get(k, 0.0) + v
+            counts[k] = counts.get(k, 0) + 1
+
+    def transitions(self) -> Transitions:
+        """Every stored transition, with its episode's replay slot as the id of the held-out split."""
+        obs, _, _, act = self.replay.all_episodes()
+        (n, t), d, a = act.shape[:2], obs.shape[-1], act.shape[-1]
+        return Transitions(obs[:, :-1].reshape(-1, d), act.reshape(-1, a), obs[:, 1:].reshape(-1, d),
+                           np.repeat(np.arange(n), t))
+
+    # checkpoints ------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "model": self.model.state_dict(), "fitted": self.fitted,
+                "cycles": self.cycles, "gen": self.gen.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.model.load_state_dict(state["model"])
+        self.fitted, self.cycles = bool(state["fitted"]), int(state["cycles"])
+        self.gen.set_state(state["gen"])
