@@ -23,7 +23,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from testbed.collect import STATE_SPEC
+from testbed.collect import STATE_SPEC, clear_warm_start
 from testbed.errors import UserError
 from testbed.tasks import Task
 from testbed.types import Episodes
@@ -241,25 +241,28 @@ def to_episodes(dataset: Any, task: Task) -> Episodes:
 def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int]:
     """Replay every episode from its reset seed with its actions; (episodes matching, episodes).
 
-    The reset must give the recorded first observation; the recorded first state is then loaded too,
-    because the solver's warm start (not part of a reset) carries over from the episode before.
-    Observations are stored in float32, so they are compared to a relative tolerance `tol`; recorded
-    states are float64 and must match to 1e-9.
+    The replayer's recipe, which the README gives: one env for all episodes, `reset(seed=episode seed)`,
+    the solver's warm start cleared (testbed.collect.clear_warm_start, as the recorder did), then the
+    stored (float32) actions. The reset must give the recorded first observation and, where states were recorded, the
+    recorded first state. Observations are stored in float32, so they are compared to a relative
+    tolerance `tol`; recorded states are float64 and must match to 1e-9.
     """
     env = task.make_env().unwrapped
     good = 0
     seeds = dataset.storage.get_episode_metadata(range(dataset.total_episodes))
     for ep, meta in zip(dataset.iterate_episodes(), seeds):
         obs, _ = env.reset(seed=int(meta["seed"]))
+        clear_warm_start(env)
         ok = np.allclose(obs["observation"], ep.observations["observation"][0], rtol=tol, atol=tol)
         states = (ep.infos or {}).get("state")
         state = np.zeros(mujoco.mj_stateSize(env.model, STATE_SPEC))
         if states is not None:
-            mujoco.mj_setState(env.model, env.data, np.asarray(states[0], np.float64), STATE_SPEC)
+            mujoco.mj_getState(env.model, env.data, state, STATE_SPEC)
+            ok = ok and np.allclose(state, states[0], rtol=0, atol=1e-9)
         for t, a in enumerate(ep.actions):
             if not ok:
                 break
-            obs, *_ = env.step(a.astype(np.float64))  # as the collector steps: float64 actions
+            obs, *_ = env.step(a)  # the stored float32 actions, as the collector stepped them
             ok = np.allclose(obs["observation"], ep.observations["observation"][t + 1], rtol=tol, atol=tol)
             if states is not None:
                 mujoco.mj_getState(env.model, env.data, state, STATE_SPEC)

@@ -55,6 +55,15 @@ class _Shared:
                        for k, s in shapes.items()}
 
 
+def clear_warm_start(env: Any) -> None:
+    """Zero MuJoCo's solver warm start (qacc_warmstart), which a reset keeps from the episode before: every
+    episode then depends on its reset seed and actions alone, so `reset(seed=s)`, this, and the actions
+    replay a recorded episode exactly in any env (README, Demonstrations)."""
+    data = getattr(env, "data", None)
+    if data is not None and hasattr(data, "qacc_warmstart"):
+        data.qacc_warmstart[:] = 0.0
+
+
 class _EnvGroup:
     """The envs with global indices [lo, hi), writing into shared buffers."""
 
@@ -73,12 +82,15 @@ class _EnvGroup:
     def reset(self, seeds: np.ndarray) -> None:
         for j, env in enumerate(self.envs):
             obs, _ = env.reset(seed=int(seeds[self.lo + j]))
+            clear_warm_start(env)
             self._write(self.lo + j, obs)
 
     def step(self) -> None:
         for j, env in enumerate(self.envs):
             i = self.lo + j
-            obs, reward, _, _, info = env.step(self.a["action"][i].copy())
+            # float32, the action space's dtype and what datasets store: the env scales the action in its
+            # dtype, so a replay of the stored actions computes exactly what the recording did
+            obs, reward, _, _, info = env.step(self.a["action"][i].astype(np.float32))
             self._write(i, obs)
             self.a["reward"][i] = reward
             self.a["success"][i] = float(info.get("is_success", 0.0))

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import minari
+import numpy as np
 import pytest
 
 from demos import dataset as ds
@@ -71,3 +72,29 @@ def test_corrupt_dataset_is_one_clear_line(store, tmp_path):
     path.write_bytes(b"garbage" * 100)
     res = cli("demos", "show", "fetch-reach/broken-v0")
     assert res.returncode == 2 and "corrupt" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_the_plain_minari_recipe_replays_every_push_demo(tmp_path, monkeypatch):
+    """What a Minari user writes: recover_environment() once, then per episode reset(seed=its seed) and the
+    stored actions as they are (float32): all 40 FetchPush demos replay to 1e-5 (recorded in float64, 38 did);
+    with the solver's warm start cleared after the reset too (the README's extra line), bit for bit."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    res = cli("demos", "collect", "--task", "FetchPush", "--episodes", "40")
+    assert res.returncode == 0, res.stderr
+    data = minari.load_dataset("fetch-push/scripted-v0")
+    env = data.recover_environment()
+    seeds = [int(m["seed"]) for m in data.storage.get_episode_metadata(range(data.total_episodes))]
+    for clear, atol in ((False, 1e-5), (True, 0.0)):
+        exact = 0
+        for seed, ep in zip(seeds, data.iterate_episodes()):
+            obs, _ = env.reset(seed=seed)
+            if clear:
+                env.unwrapped.data.qacc_warmstart[:] = 0.0
+            first = obs["observation"].astype(np.float32)
+            ok = np.allclose(first, ep.observations["observation"][0], rtol=0, atol=atol)
+            for t, a in enumerate(ep.actions):
+                obs, *_ = env.step(a)
+                ok = ok and np.allclose(obs["observation"].astype(np.float32), ep.observations["observation"][t + 1],
+                                        rtol=0, atol=atol)
+            exact += ok
+        assert exact == data.total_episodes == 40, (clear, exact)
