@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,13 +31,13 @@ def _expert(task: Task, expert: str) -> tuple[Callable[[Obs], np.ndarray], str]:
     if expert == "scripted":
         return scripted_expert(task.name), "scripted"
     from testbed.runs import load_checkpoint
-    from testbed.train import from_run_dir, make_agent
+    from testbed.train import from_run_dir, load_agent, make_agent
 
     run = from_run_dir(Path(expert))
     if run.task.name.removesuffix("-dense") != task.name.removesuffix("-dense"):
         raise UserError(f"--expert {expert} was trained on {run.task.name}, not {task.name}")
     agent = make_agent(run)
-    agent.load_state_dict(load_checkpoint(Path(expert))["agent"])
+    load_agent(run, agent, load_checkpoint(Path(expert)), f"--expert {expert}")
     return (lambda o: agent.act(o, explore=False)), f"{run.spec.name}"
 
 
@@ -105,6 +106,36 @@ def list_cmd() -> None:
                       str(meta.get("total_episodes")), str(meta.get("total_steps")),
                       str(meta.get("algorithm_name", "-")), _fmt(meta.get("testbed_success_rate")))
     console.print(table)
+
+
+@app.command()
+def check(clean: bool = typer.Option(False, "--clean", help="delete the leftovers of killed writes")) -> None:
+    """The store's health: every dataset read whole and checked against its checksums, and leftovers of
+    killed `demos collect` runs. Exit 1 when something is wrong (after --clean: when a dataset is)."""
+    import minari
+
+    bad = 0
+    for left in ds.leftovers():
+        if clean:
+            shutil.rmtree(left, ignore_errors=True)
+            console.print(f"deleted {left}, the leftover of a killed `demos collect`")
+        else:
+            bad += 1
+            console.print(f"leftover: {left} (a killed `demos collect`; `testbed demos check --clean` deletes it)")
+    ids = sorted(minari.list_local_datasets())
+    for dataset_id in ids:
+        try:
+            data = ds.load(dataset_id)
+            ds.check_digests(data, list(data.iterate_episodes()))
+        except UserError as e:
+            bad += 1
+            console.print(f"{e}; `minari delete {dataset_id}` removes it")
+        else:
+            sums = "checksums match" if data.storage.metadata.get("testbed_sha256") else "no checksums to check"
+            console.print(f"ok: {dataset_id} ({data.total_episodes} episodes, {sums})")
+    console.print(f"{len(ids)} datasets in {ds.datasets_path()}, {bad} problem{'s' * (bad != 1)}")
+    if bad:
+        raise typer.Exit(1)
 
 
 def _fmt(x: Any) -> str:

@@ -10,12 +10,13 @@ Written without minari's DataCollector (which needs jax), from EpisodeBuffers.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import re
 import shutil
 import tempfile
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any
@@ -129,6 +130,7 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
                 description=f"{task.name} demonstrations by {expert} (action noise {noise}), written by the testbed",
             )
         dataset.storage.update_metadata({
+            "testbed_sha256": ",".join(episode_digests(dataset.iterate_episodes())),  # metadata holds strings
             "testbed_task": task.name, "testbed_expert": expert, "testbed_noise": noise,
             "testbed_success_rate": float(np.mean(successes)),
             "testbed_versions": {p: version(p) for p in ("mujoco", "gymnasium-robotics", "minari", "numpy")},
@@ -207,12 +209,43 @@ def load(dataset_id: str) -> Any:
         raise UserError(f"dataset {dataset_id!r} is corrupt or unreadable ({type(e).__name__})") from None
 
 
+def episode_digests(episodes: Iterable[Any]) -> list[str]:
+    """One sha256 per episode over its observations, actions, rewards and infos as stored (hex strings)."""
+    out = []
+    for ep in episodes:
+        h = hashlib.sha256()
+        obs = ep.observations if isinstance(ep.observations, dict) else {"": ep.observations}
+        infos = ep.infos or {}
+        for part in (obs, infos):
+            for key in sorted(part):
+                h.update(np.ascontiguousarray(part[key]).tobytes())
+        h.update(np.ascontiguousarray(ep.actions).tobytes())
+        h.update(np.ascontiguousarray(ep.rewards, np.float64).tobytes())
+        out.append(h.hexdigest())
+    return out
+
+
+def check_digests(dataset: Any, episodes: list[Any]) -> None:
+    """UserError naming the first episode whose data differ from the checksums written with the dataset
+    (a dataset written elsewhere, without them, passes)."""
+    stored = dataset.storage.metadata.get("testbed_sha256")
+    if stored is None:
+        return
+    stored, now = str(stored).split(","), episode_digests(episodes)
+    bad = next((i for i, (a, b) in enumerate(zip(now, stored)) if a != b), None)
+    if bad is not None or len(now) != len(stored):
+        which = f"episode {bad}" if bad is not None else f"{len(now)} episodes where {len(stored)} were written"
+        raise UserError(f"dataset {dataset.spec.dataset_id!r} is corrupt: {which} differs from the checksum "
+                        "written with it; collect it again (`testbed demos collect`)")
+
+
 def to_episodes(dataset: Any, task: Task) -> Episodes:
-    """Every episode of a Minari dataset for `task` as one Episodes batch (shapes checked)."""
+    """Every episode of a Minari dataset for `task` as one Episodes batch (shapes and checksums checked)."""
     spec = dataset.spec.env_spec
     if spec is not None and spec.id != task.env_id:
         raise UserError(f"dataset {dataset.spec.dataset_id!r} is for {spec.id}, not {task.env_id} ({task.name})")
     eps = list(dataset.iterate_episodes())
+    check_digests(dataset, eps)
     meta = list(dataset.storage.get_episode_metadata(range(dataset.total_episodes)))
     obs, ach, des, act, rew, suc, seeds = [], [], [], [], [], [], []
     for ep in eps:
@@ -247,6 +280,7 @@ def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int]:
     recorded first state. Observations are stored in float32, so they are compared to a relative
     tolerance `tol`; recorded states are float64 and must match to 1e-9.
     """
+    check_digests(dataset, list(dataset.iterate_episodes()))
     env = task.make_env().unwrapped
     good = 0
     seeds = dataset.storage.get_episode_metadata(range(dataset.total_episodes))

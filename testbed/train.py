@@ -215,16 +215,21 @@ def _restore(run: Run, agent: Any) -> dict[str, Any] | None:
                             "resuming would lose them (restore the checkpoint, or start a new run)")
         return None
     state = runs.load_checkpoint(ckpt_path)
+    load_agent(run, agent, state, f"--resume {run.run_dir}")
+    return state
+
+
+def load_agent(run: Run, agent: Any, state: dict[str, Any], label: str) -> None:
+    """Load a checkpoint's agent state into `agent`, built from `run`; a checkpoint of another task or agent,
+    or one whose tensors do not fit, is a UserError starting with `label`."""
     for key, mine in (("task", run.task.name), ("agent_name", run.spec.name)):
         if state.get(key, mine) != mine:
-            raise UserError(f"--resume {run.run_dir}: its checkpoint is of {key.removesuffix('_name')} "
-                            f"{state[key]!r}, but config.json says {mine!r}")
+            raise UserError(f"{label}: its checkpoint is of {key.removesuffix('_name')} {state[key]!r}, but "
+                            f"config.json says {mine!r}")
     try:
         agent.load_state_dict(state["agent"])
     except (KeyError, RuntimeError, ValueError, TypeError) as e:
-        raise UserError(f"--resume {run.run_dir}: its checkpoint does not fit agent {run.spec.name!r} "
-                        f"({type(e).__name__})") from None
-    return state
+        raise UserError(f"{label}: its checkpoint does not fit agent {run.spec.name!r} ({type(e).__name__})") from None
 
 
 def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, Any] | None,

@@ -75,6 +75,32 @@ def test_a_checkpoint_of_another_agent_is_refused_on_resume(tmp_path):
     assert res.returncode == 0, res.stderr
     (reach / "checkpoint.pt").write_bytes((other / "checkpoint.pt").read_bytes())
     _assert_clean_error(cli("train", "--resume", str(reach), "--epochs", "2"), "checkpoint is of agent 'td3_her'")
+    store = tmp_path / "minari"  # the same folder as a demos expert: refused before anything is collected
+    res = cli("demos", "collect", "--task", "FetchReach", "--expert", str(reach), "--episodes", "2",
+              env={"MINARI_DATASETS_PATH": str(store)})
+    _assert_clean_error(res, f"--expert {reach}: its checkpoint is of agent 'td3_her'")
+    assert not any(store.glob("*/*/data"))
+
+
+def test_a_dataset_corrupted_after_its_first_episode_is_named_not_used(tmp_path):
+    env = {"MINARI_DATASETS_PATH": str(tmp_path / "minari")}
+    assert cli("demos", "collect", "--task", "FetchReach", "--episodes", "4", env=env).returncode == 0
+    (h5,) = (tmp_path / "minari").glob("fetch-reach/scripted-v0/data/*.hdf5")
+    data = bytearray(h5.read_bytes())
+    at = int(len(data) * 0.6)  # past the first episode's arrays
+    data[at:at + 4096] = b"\xff" * 4096
+    h5.write_bytes(data)
+    needle = "dataset 'fetch-reach/scripted-v0' is corrupt: episode"
+    _assert_clean_error(cli("demos", "verify", "fetch-reach/scripted-v0", env=env), needle)
+    _assert_clean_error(cli("train", "--task", "FetchReach", "--agent", "bc", "--demos", "fetch-reach/scripted-v0",
+                            "--epochs", "1", "--out", str(tmp_path / "bc"), env=env), needle)
+    assert not (tmp_path / "bc").exists()
+    left = tmp_path / "minari" / ".testbed-staging-999999999-x"  # a killed write's leftover (no such pid)
+    left.mkdir()
+    res = cli("demos", "check", env=env)
+    assert res.returncode == 1 and needle in res.stdout and f"leftover: {left}" in res.stdout, res.stdout
+    res = cli("demos", "check", "--clean", env=env)
+    assert res.returncode == 1 and "deleted" in res.stdout and not left.exists()  # the corrupt dataset stays
 
 
 @pytest.mark.parametrize("setting, needle", [
