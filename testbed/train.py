@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import time
 from collections.abc import Callable
@@ -40,12 +41,17 @@ class TrainConfig:
     device: str = "auto"
     """where the agent's networks and updates run: cpu, cuda, or auto (cuda when present and the agent
     can use it). Replay sampling and envs stay on the CPU"""
+    tensorboard: bool = False
+    """also write every metrics.csv column as TensorBoard scalars (x: env steps) into run_dir/tb
+    (pip install -e ".[tensorboard]"); `tensorboard --logdir runs/` then shows runs side by side"""
 
     def __post_init__(self) -> None:
         if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0:
             raise ValueError("n_envs and n_test must be >= 1, n_workers and torch_threads >= 0")
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
+        if self.tensorboard and importlib.util.find_spec("tensorboard") is None:
+            raise ValueError('tensorboard=true needs the tensorboard package: pip install -e ".[tensorboard]"')
         if self.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("device=cuda but this machine has no CUDA device (torch.cuda.is_available() is "
                              "False); use device=cpu or device=auto")
@@ -241,6 +247,7 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
         torch.set_rng_state(checkpoint["torch_rng"])
         rows, wall_before = checkpoint["metrics"], float(checkpoint["wall_s"])
         runs.write_metrics(run.run_dir, rows)
+    board = scalars_writer(run, rows)
     start = time.perf_counter()
     for stats in agent.learn(collector, run.budget):
         test_success, test_return = evaluate(agent, collector, run.train_cfg.n_test)
@@ -258,6 +265,24 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
             "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall,
         })
         runs.write_metrics(run.run_dir, rows)
+        if board is not None:
+            for key, value in row.items():
+                if key not in ("epoch", "env_steps") and isinstance(value, int | float):
+                    board.add_scalar(key, value, global_step=stats.env_steps)
+            board.flush()
         if on_epoch is not None:
             on_epoch(row)
+    if board is not None:
+        board.close()
     return rows
+
+
+def scalars_writer(run: Run, rows: list[dict[str, Any]]) -> Any:
+    """A TensorBoard writer into run_dir/tb when the run asks for one; on resume it purges the events past
+    the checkpoint (those of epochs a kill lost), as metrics.csv drops their rows."""
+    if not run.train_cfg.tensorboard:
+        return None
+    from torch.utils.tensorboard import SummaryWriter
+
+    purge = int(rows[-1]["env_steps"]) + 1 if rows else None
+    return SummaryWriter(str(run.run_dir / "tb"), purge_step=purge)

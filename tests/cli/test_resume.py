@@ -4,6 +4,7 @@ import csv
 import signal
 import time
 
+import numpy as np
 import pytest
 
 from tests.helpers import cli, popen
@@ -39,3 +40,21 @@ def test_kill_and_resume_loses_and_repeats_nothing(tmp_path, sig):
     with open(out / "metrics.csv") as f:
         steps = [int(float(r["env_steps"])) for r in csv.DictReader(f)]
     assert steps == [200 * e for e in range(1, 7)]
+
+
+def test_tensorboard_scalars_equal_metrics_csv_and_survive_a_resume(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "run"
+    args = ["--task", "FetchReach", "--agent", "ddpg_her", "n_cycles=1", "n_test=1", "tensorboard=true"]
+    assert cli("train", *args, "--epochs", "2", "--out", str(out)).returncode == 0
+    res = cli("train", "--resume", str(out), "--epochs", "3")
+    assert res.returncode == 0, res.stderr
+    board = EventAccumulator(str(out / "tb"))
+    board.Reload()
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    for key in ("test_success_rate", "critic_loss", "wall_s"):
+        events = board.Scalars(key)
+        assert [e.step for e in events] == [int(float(r["env_steps"])) for r in rows]
+        np.testing.assert_allclose([e.value for e in events], [float(r[key]) for r in rows], rtol=1e-6)
