@@ -12,6 +12,7 @@ from agents.mpc_value import MPCValueAgent, MPCValueConfig
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from agents.pilco import PILCO_SPEC
 from agents.ppo import PPOAgent, PPOConfig
+from agents.rlpd import RLPDAgent, RLPDConfig
 from testbed.registry import AGENTS, AgentSpec, register_agent
 
 
@@ -44,6 +45,9 @@ for _spec in [
               HerBCConfig, lambda task, cfg, seed: HerBCAgent(task, cfg, seed)),
     AgentSpec("ddpgfd", "rl+demos", "DDPGfD: prioritised replay keeping demos, n-step loss, L2, demo pretraining",
               DDPGfDConfig, lambda task, cfg, seed: DDPGfDAgent(task, cfg, seed)),
+    AgentSpec("rlpd", "rl+demos", "RLPD: SAC + HER, every batch half demos, a LayerNorm critic ensemble (min of "
+              "a random pair), one update per env step (Ball et al. 2023; --demos ID)", RLPDConfig,
+              lambda task, cfg, seed: RLPDAgent(task, cfg, seed)),
     AgentSpec("mpc_mlp", "model-based", "MPC (CEM) on a deterministic MLP dynamics model, refitted every epoch",
               MPCConfig, _mpc("mlp")),
     AgentSpec("mpc_ensemble", "model-based", "PETS: MPC (CEM) on a probabilistic ensemble with trajectory sampling",

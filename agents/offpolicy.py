@@ -244,15 +244,21 @@ class OffPolicyAgent:
         self.actor_opt.step()
         self.rule.after_actor_step(self.nets, self.extra_opt, extra)
 
-    def update(self) -> dict[str, float]:
-        """One gradient step on a HER batch (batch_size from every emulated worker); returns losses."""
+    def sample_batch(self) -> tuple[Batch, float | torch.Tensor]:
+        """A HER batch (batch_size from every emulated worker) and the discount of its targets: gamma, or with
+        n_step > 1 each row's gamma^steps."""
         n = self.cfg.batch_size * self.cfg.workers
-        discount: float | torch.Tensor = self.gamma
         if self.cfg.n_step == 1:
-            b: Batch = self.replay.sample(n, self.her, self.task.reward, self.rng)
-        else:
-            b, disc = self.replay.sample_n_step(n, self.her, self.task.reward, self.rng, self.cfg.n_step, self.gamma)
-            discount = torch.from_numpy(disc).to(self.device)
+            return self.replay.sample(n, self.her, self.task.reward, self.rng), self.gamma
+        b, disc = self.replay.sample_n_step(n, self.her, self.task.reward, self.rng, self.cfg.n_step, self.gamma)
+        return b, torch.from_numpy(disc).to(self.device)
+
+    def update(self) -> dict[str, float]:
+        """One gradient step on a sampled batch; returns losses."""
+        return self.update_on(*self.sample_batch())
+
+    def update_on(self, b: Batch, discount: float | torch.Tensor) -> dict[str, float]:
+        """One gradient step of the critic(s) and, when due, the actor on batch b; returns losses."""
         x, x2, a, r = self.tensors(b)
         y = self.td_target(x2, r, discount)
         q = self.nets.critic(x, a)

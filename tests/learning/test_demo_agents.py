@@ -46,7 +46,18 @@ def test_ddpgfd_pretrains_on_demos_and_keeps_sampling_them(pnp_demos):
     assert np.array_equal(other.tree.tree, agent.tree.tree)
 
 
-@pytest.mark.parametrize("agent, needle", [("her_bc", "needs a dataset"), ("ddpgfd", "needs a dataset")])
+def test_rlpd_solves_fetch_reach_in_2000_steps_with_demos(tmp_path):
+    """RLPD with 100 scripted demos, half of every batch: FetchReach within 2,000 env steps (sac_her alone
+    needs ~5,000, tests/learning/test_model_free.py). PickAndPlace figures: bench/RESULTS.md."""
+    with scripted_demos(tmp_path, "FetchReach"):
+        run = resolve("FetchReach", "rlpd", 0, ["demos=fetch-reach/scripted-v0", "n_test=10"], Budget(env_steps=2000),
+                      tmp_path / "rlpd")
+        rows = train(run)
+    assert max(r["test_success_rate"] for r in rows) >= 0.8, rows
+
+
+@pytest.mark.parametrize("agent, needle", [("her_bc", "needs a dataset"), ("ddpgfd", "needs a dataset"),
+                                           ("rlpd", "needs a dataset")])
 def test_demo_agents_refuse_to_start_without_demos(tmp_path, agent, needle):
     res = cli("train", "--task", "FetchPickAndPlace", "--agent", agent, "--epochs", "1", "--out", str(tmp_path / "r"))
     assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, res.stderr
