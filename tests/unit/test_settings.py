@@ -75,3 +75,15 @@ def test_ddpg_her_ships_tuned_multi_worker_settings_but_not_for_reach():
     assert push.settings == "tuned" and push.agent_cfg.workers == 2 and push.train_cfg.n_test == 20
     reach = resolve("FetchReach", "ddpg_her", 0, [], Budget(epochs=1), Path("unused"))
     assert reach.agent_cfg == OffPolicyConfig() and reach.settings_applied == ()
+
+
+def test_her_bc_ships_the_reference_recipe_and_keeps_its_own_defaults():
+    from testbed.train import resolve
+    from testbed.types import Budget
+
+    ref = resolve("FetchPickAndPlace", "her_bc", 0, ["settings=reference", "demos=x"], Budget(epochs=1), Path("u"))
+    cfg = ref.agent_cfg
+    assert (cfg.batch_size + cfg.demo_batch_size, cfg.demo_batch_size, cfg.demo_her) == (1024, 128, "future")
+    assert (cfg.random_eps, cfg.noise_eps, cfg.n_cycles) == (0.1, 0.1, 20)
+    plain = resolve("FetchPickAndPlace", "her_bc", 0, ["demos=x"], Budget(epochs=1), Path("u")).agent_cfg
+    assert (plain.batch_size, plain.demo_batch_size, plain.demo_her) == (256, 128, "none")  # today's recipe
