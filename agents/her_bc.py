@@ -17,9 +17,10 @@ import torch
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from demos import dataset as ds
 from testbed.config import require_positive
+from testbed.errors import UserError
 from testbed.replay import EpisodeReplay, HerConfig
 from testbed.tasks import Task
-from testbed.types import Batch, Episodes
+from testbed.types import Batch, Episodes, Starts
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,9 @@ class HerBCConfig(OffPolicyConfig):
     """clone a demo action only where Q(s, a_demo) > Q(s, pi(s))"""
     demo_her: str = "none"
     """relabelling of demo goals: none keeps the goal the demo pursued (future, final, episode: as her)"""
+    demo_resets: float = 0.0
+    """fraction of training episodes that start from a state of a recorded demo (a uniform step of a uniform
+    demo, restored with mj_setState) pursuing that demo's goal (Nair et al.); test episodes never do"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -52,6 +56,8 @@ class HerBCConfig(OffPolicyConfig):
             raise ValueError("her_bc learns from one-step targets: n_step must be 1")
         if self.bc_weight < 0 or self.rl_weight < 0:
             raise ValueError("bc_weight and rl_weight must be >= 0")
+        if not 0.0 <= self.demo_resets <= 1.0:
+            raise ValueError(f"demo_resets must be in [0, 1], got {self.demo_resets}")
 
 
 def load_demos(task: Task, dataset_id: str) -> Episodes:
@@ -77,9 +83,22 @@ class HerBCAgent(OffPolicyAgent):
     def __init__(self, task: Task, cfg: HerBCConfig, seed: int = 0) -> None:
         super().__init__(task, cfg, "ddpg", seed)
         episodes = load_demos(task, cfg.demos)  # fails here, before any training, on a bad dataset
+        if cfg.demo_resets and episodes.states is None:
+            raise UserError(f"demo_resets needs demos with recorded MuJoCo states; {cfg.demos!r} has none "
+                            "(collect them with `testbed demos collect`)")
         self.demos = demo_replay(task, episodes)
+        self.demo_states = episodes.states  # (N, T+1, S) or None
         self.demo_her = HerConfig(cfg.demo_her, cfg.her_k)
         self.update_normalisers(episodes)  # the demos count; restored from the checkpoint on resume
+
+    def starts(self, n_envs: int) -> Starts | None:
+        """With probability demo_resets per env, a demo's state at a uniform step and that demo's goal."""
+        if not self.cfg.demo_resets:
+            return None
+        on = self.rng.random(n_envs) < self.cfg.demo_resets
+        ep = self.rng.integers(0, self.demo_states.shape[0], n_envs)
+        t = self.rng.integers(0, self.task.horizon, n_envs)
+        return Starts(on, self.demo_states[ep, t], self.demos.desired[ep, t].astype(np.float64))
 
     def update(self) -> dict[str, float]:
         cfg = self.cfg

@@ -23,7 +23,7 @@ from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.replay import EpisodeReplay, HerConfig, WorkerReplays
 from testbed.tasks import Task
-from testbed.types import Batch, Budget, Episodes, EpochStats, Obs
+from testbed.types import Batch, Budget, Episodes, EpochStats, Obs, Starts
 
 MAX_BUFFER = 100_000_000
 """the largest replay accepted (FetchPush at 1e8 transitions holds ~14 GB)"""
@@ -276,6 +276,10 @@ class OffPolicyAgent:
             losses["actor_loss"] = actor_loss.detach().item()
         return losses
 
+    def starts(self, n_envs: int) -> Starts | None:
+        """Where the next training rollout's episodes start: None, plain resets (her_bc may reset to demo states)."""
+        return None
+
     def after_cycle(self, sums: dict[str, float], counts: dict[str, int]) -> None:
         """A hook after every cycle's updates (mpc_value refits its model here); adds to the epoch's losses."""
 
@@ -306,7 +310,7 @@ class OffPolicyAgent:
             final_success, returns, sums, counts = [], [], {}, {}
             for _ in range(self.n_cycles):
                 for worker in range(self.cfg.workers):
-                    ep = collector.rollout(lambda o: self.act(o, explore=True))
+                    ep = collector.rollout(lambda o: self.act(o, explore=True), starts=self.starts(collector.n_envs))
                     self.observe(ep, worker)
                     final_success.append(ep.success[:, -1])
                     returns.append(ep.rewards.sum(1))

@@ -247,7 +247,7 @@ def to_episodes(dataset: Any, task: Task) -> Episodes:
     eps = list(dataset.iterate_episodes())
     check_digests(dataset, eps)
     meta = list(dataset.storage.get_episode_metadata(range(dataset.total_episodes)))
-    obs, ach, des, act, rew, suc, seeds = [], [], [], [], [], [], []
+    obs, ach, des, act, rew, suc, seeds, states = [], [], [], [], [], [], [], []
     for ep in eps:
         o = ep.observations
         if not isinstance(o, dict) or o["observation"].shape[1:] != (task.obs_dim,) or \
@@ -264,11 +264,14 @@ def to_episodes(dataset: Any, task: Task) -> Episodes:
         rew.append(ep.rewards)
         info = ep.infos or {}
         suc.append(np.asarray(info.get("is_success", np.zeros(task.horizon + 1)))[1:])
+        states.append(info.get("state"))
         seed = meta[len(seeds)].get("seed")
         seeds.append(-1 if seed is None else int(seed))
     f32 = np.float32
+    full = all(s is not None for s in states)  # every episode recorded its MuJoCo states
     return Episodes(np.array(obs, f32), np.array(ach, f32), np.array(des, f32), np.array(act, f32),
-                    np.array(rew, f32), np.array(suc, f32), np.array(seeds))
+                    np.array(rew, f32), np.array(suc, f32), np.array(seeds),
+                    np.array(states, np.float64) if full and states else None)
 
 
 def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int]:

@@ -18,7 +18,7 @@ import numpy as np
 
 from testbed.fastenv import speed_up
 from testbed.tasks import Task, make_gym_env
-from testbed.types import Episodes, Obs
+from testbed.types import Episodes, Obs, Starts
 
 Policy = Callable[[Obs], np.ndarray]
 """Maps a batched observation to actions (B, A) in [-1, 1]."""
@@ -46,6 +46,8 @@ class _Shared:
             "reward": (n,),
             "success": (n,),
             "state": (n, n_state),
+            "start_on": (n,),
+            "start_goal": (n, task.goal_dim),
         }
         if raw is None:
             make = ctx.RawArray if ctx is not None else (lambda _t, size: bytearray(8 * size))
@@ -80,10 +82,18 @@ class _EnvGroup:
             mujoco.mj_getState(env.model, env.data, self.a["state"][i], STATE_SPEC)
 
     def reset(self, seeds: np.ndarray) -> None:
+        """Reset every env from its seed; where start_on is set, then restore the state in the state buffer
+        and pursue the goal in start_goal (a reset to a demo state)."""
         for j, env in enumerate(self.envs):
-            obs, _ = env.reset(seed=int(seeds[self.lo + j]))
+            i = self.lo + j
+            obs, _ = env.reset(seed=int(seeds[i]))
             clear_warm_start(env)
-            self._write(self.lo + j, obs)
+            if self.a["start_on"][i]:
+                mujoco.mj_setState(env.model, env.data, self.a["state"][i], STATE_SPEC)
+                mujoco.mj_forward(env.model, env.data)
+                env.goal = self.a["start_goal"][i].copy()
+                obs = env._get_obs()
+            self._write(i, obs)
 
     def step(self) -> None:
         for j, env in enumerate(self.envs):
@@ -192,11 +202,21 @@ class Collector:
             obs["state"] = a["state"].copy()
         return obs
 
-    def rollout(self, policy: Policy, stream: str = "train", seeds: np.ndarray | None = None) -> Episodes:
-        """One full episode in every env, acting with `policy`. Counts env steps of the train stream."""
+    def rollout(self, policy: Policy, stream: str = "train", seeds: np.ndarray | None = None,
+                starts: Starts | None = None) -> Episodes:
+        """One full episode in every env, acting with `policy`. Counts env steps of the train stream.
+        With `starts` (needs record_states), the envs it marks begin from its states and goals."""
         t_max, task = self.task.horizon, self.task
         b = self.n_envs
         seeds = self.rngs[stream].integers(0, 2**31 - 1, size=b) if seeds is None else np.asarray(seeds)
+        on = self.shared.arrays["start_on"]
+        on[:] = 0.0
+        if starts is not None and starts.on.any():
+            if not self.shared.arrays["state"].shape[1]:
+                raise ValueError("starts need a collector with record_states=True")
+            on[:] = starts.on
+            self.shared.arrays["state"][starts.on] = starts.states[starts.on]
+            self.shared.arrays["start_goal"][starts.on] = starts.goals[starts.on]
         self._call("reset", seeds)
         obs = np.zeros((b, t_max + 1, task.obs_dim), np.float32)
         ach = np.zeros((b, t_max + 1, task.goal_dim), np.float32)

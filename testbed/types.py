@@ -12,6 +12,15 @@ Obs = Mapping[str, np.ndarray]
 """A batched goal observation: observation (B, D), achieved_goal (B, G), desired_goal (B, G)."""
 
 
+class Starts(NamedTuple):
+    """Where a rollout's episodes start instead of a plain reset: on (B,) bool, which envs; states (B, S) the
+    MuJoCo integration states to restore there (mj_setState); goals (B, G) the goals to pursue from them."""
+
+    on: np.ndarray
+    states: np.ndarray
+    goals: np.ndarray
+
+
 class Episodes(NamedTuple):
     """B complete episodes of horizon T, as the collector returns them.
 

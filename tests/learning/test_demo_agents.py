@@ -62,3 +62,23 @@ def test_demo_agents_refuse_to_start_without_demos(tmp_path, agent, needle):
     res = cli("train", "--task", "FetchPickAndPlace", "--agent", agent, "--epochs", "1", "--out", str(tmp_path / "r"))
     assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, res.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_her_bc_resets_training_episodes_to_demo_states(pnp_demos):
+    """demo_resets=1: every training episode starts at a state of a demo, pursuing that demo's goal."""
+    from testbed.collect import Collector
+
+    run = resolve("FetchPickAndPlace", "her_bc", 0, [f"demos={DEMOS}", "demo_resets=1.0"], Budget(epochs=1),
+                  pnp_demos / "resets")
+    agent = make_agent(run)
+    with Collector(run.task, 2, 0, seed=0, record_states=True) as c:
+        ep = c.rollout(lambda o: agent.act(o, explore=True), starts=agent.starts(2))
+        test = c.rollout(lambda o: agent.act(o, explore=False), stream="test")
+    demo_obs = agent.demos.obs[:, :-1].reshape(-1, run.task.obs_dim)
+    demo_states = agent.demo_states[:, :-1].reshape(-1, agent.demo_states.shape[-1])
+    for state, first, goal in zip(ep.states[:, 0], ep.obs[:, 0], ep.desired[:, 0]):
+        assert np.abs(demo_states - state).max(1).min() < 1e-9  # exactly one of the demos' states
+        # (its observation to 1e-3: the env observes positions one substep old after a step, fresh after a reset)
+        assert np.abs(demo_obs - first).max(1).min() < 1e-3
+        assert np.abs(agent.demos.desired.reshape(-1, run.task.goal_dim) - goal).max(1).min() < 1e-6
+    assert np.abs(demo_obs - test.obs[0, 0]).max(1).min() > 1e-3  # test episodes reset plainly

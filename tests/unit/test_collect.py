@@ -65,3 +65,28 @@ def test_a_dead_worker_is_an_error_not_a_hang():
             c.rollout(lambda o: np.zeros((2, 4), np.float32))
     finally:
         c.close()
+
+
+def test_a_rollout_can_start_from_recorded_states_and_goals():
+    """Resets to demo states: the marked envs begin exactly at a recorded state, pursuing its episode's goal,
+    and from there step as the recording did; the unmarked env resets from its seed as usual."""
+    from demos.experts import scripted_expert
+    from testbed.types import Starts
+
+    task = TASKS["FetchPush"]
+    expert = scripted_expert("FetchPush")
+    with Collector(task, 3, 1, seed=0, record_states=True) as c:
+        rec = c.rollout(expert)
+        t = 10
+        starts = Starts(np.array([True, False, True]), rec.states[:, t], rec.desired[:, t].astype(np.float64))
+        steps = iter(range(task.horizon))
+
+        def recorded_actions(o):  # the recording's actions from step t on
+            return rec.actions[:, min(t + next(steps), task.horizon - 1)]
+
+        ep = c.rollout(recorded_actions, starts=starts, seeds=rec.seeds)
+    for i in (0, 2):
+        np.testing.assert_allclose(ep.obs[i, 0], rec.obs[i, t], atol=1e-6)
+        np.testing.assert_allclose(ep.desired[i, 0], rec.desired[i, t], atol=1e-6)
+        np.testing.assert_allclose(ep.obs[i, 1:5], rec.obs[i, t + 1:t + 5], atol=1e-5)  # same actions, same path
+    np.testing.assert_allclose(ep.obs[1, 0], rec.obs[1, 0], atol=1e-6)  # a plain reset from the same seed
