@@ -21,7 +21,7 @@ from testbed.collect import Collector
 from testbed.config import require_positive
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
-from testbed.replay import EpisodeReplay, HerConfig, WorkerReplays
+from testbed.replay import PRIORITIES, EpisodeReplay, HerConfig, WorkerReplays
 from testbed.tasks import Task
 from testbed.types import Batch, Budget, Episodes, EpochStats, Obs, Starts
 
@@ -96,6 +96,9 @@ class OffPolicyConfig:
     """emulated openai/baselines workers: every cycle each worker collects one rollout of n_envs envs into
     its own replay, and every update draws batch_size transitions from each worker's replay (batch_size x
     workers in all), as N MPI workers averaging their gradients do; targets still move once per cycle"""
+    replay_priority: str = "uniform"
+    """which episodes updates draw: uniform, or energy (energy-based prioritisation, Zhao & Tresp 2018:
+    in proportion to how much the object gained potential + kinetic energy, clipped per step)"""
     n_step: int = 1
     """TD targets from n-step returns towards the (relabelled) goal, uncorrected for the exploring policy
     (multi-step HER, Yang et al. 2021); 1 = one-step targets, baselines"""
@@ -114,7 +117,7 @@ class OffPolicyConfig:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay",
                          "workers", "n_step")
-        for name, valid in (("init", INITS), ("norm_goals", ("stored", "her"))):
+        for name, valid in (("init", INITS), ("norm_goals", ("stored", "her")), ("replay_priority", PRIORITIES)):
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}")
         if min(self.n_cycles, self.critic_warmup, self.n_critics, self.min_over, self.polyak_every) < 0:
@@ -160,8 +163,8 @@ class OffPolicyAgent:
         self.critic_opt = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.lr_critic)
         self.extra_opt = self.rule.make_extra_opt(self.nets, cfg)
         dims = self.replay_dims = (task.horizon, task.obs_dim, task.goal_dim, task.act_dim)
-        self.replay = EpisodeReplay(cfg.buffer_size, *dims) if cfg.workers == 1 else \
-            WorkerReplays(cfg.workers, cfg.buffer_size, *dims)
+        self.replay = EpisodeReplay(cfg.buffer_size, *dims, cfg.replay_priority) if cfg.workers == 1 else \
+            WorkerReplays(cfg.workers, cfg.buffer_size, *dims, cfg.replay_priority)
         self.epoch = 0
         self.updates = 0
         self.device = torch.device("cpu")

@@ -19,6 +19,21 @@ from testbed.tasks import RewardFn
 from testbed.types import Batch, Episodes
 
 HER_STRATEGIES = ("future", "final", "episode", "none")
+PRIORITIES = ("uniform", "energy")
+"""How episodes are drawn: uniform, or energy (EBP, Zhao & Tresp 2018: by how much the object moved)"""
+DT = 0.04
+"""seconds per env step of the Fetch and Hand tasks, for the object's velocity in `trajectory_energy`"""
+
+
+def trajectory_energy(achieved: np.ndarray, clip: float = 0.5, g: float = 9.81) -> np.ndarray:
+    """EBP's trajectory energy of each episode from its achieved goals (B, T+1, G), the object's position in
+    the first 3: the sum over steps of the rise in the object's potential plus kinetic energy per unit mass
+    (g z + |v|^2 / 2, v from position differences), each step's rise clipped to [0, clip]. -> (B,)"""
+    pos = achieved[..., :3].astype(np.float64)
+    v = np.diff(pos, axis=1) / DT  # (B, T, 3): the velocity over each step
+    e = g * pos[..., 2]  # (B, T+1): potential; the object starts at rest
+    e[:, 1:] += 0.5 * (v**2).sum(-1)
+    return np.clip(np.diff(e, axis=1), 0.0, clip).sum(1)
 
 
 @dataclass(frozen=True)
@@ -47,14 +62,18 @@ class EpisodeReplay:
     capacity_steps is in transitions; it holds capacity_steps // T episodes.
     """
 
-    def __init__(self, capacity_steps: int, horizon: int, obs_dim: int, goal_dim: int, act_dim: int) -> None:
-        self.horizon = horizon
+    def __init__(self, capacity_steps: int, horizon: int, obs_dim: int, goal_dim: int, act_dim: int,
+                 priority: str = "uniform") -> None:
+        if priority not in PRIORITIES:
+            raise UserError(f"unknown replay priority {priority!r}; valid: {', '.join(PRIORITIES)}")
+        self.horizon, self.priority = horizon, priority
         self.capacity = max(1, capacity_steps // horizon)
         n, t = self.capacity, horizon
         self.obs = np.zeros((n, t + 1, obs_dim), np.float32)
         self.achieved = np.zeros((n, t + 1, goal_dim), np.float32)
         self.desired = np.zeros((n, t, goal_dim), np.float32)
         self.actions = np.zeros((n, t, act_dim), np.float32)
+        self.energy = np.zeros(n)  # EBP's trajectory energy per slot (priority energy)
         self.n_episodes = 0  # total ever stored; the ring index is n_episodes % capacity
 
     @property
@@ -74,15 +93,27 @@ class EpisodeReplay:
         self.achieved[idx] = episodes.achieved
         self.desired[idx] = episodes.desired
         self.actions[idx] = episodes.actions
+        if self.priority == "energy":
+            self.energy[idx] = trajectory_energy(episodes.achieved)
         self.n_episodes += b
 
     def sample(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator) -> Batch:
         """n transitions, a fraction relabelled by `her`, rewards from one call of reward_fn."""
         if self.size == 0:
             raise RuntimeError("sample() on an empty replay buffer")
-        ep = rng.integers(0, self.size, size=n)
+        ep = self.episodes(n, rng)
         t = rng.integers(0, self.horizon, size=n)
         return self.gather(ep, t, her, reward_fn, rng)
+
+    ENERGY_FLOOR = 0.01
+    """added to every episode's energy, so episodes in which the object never moved are still drawn"""
+
+    def episodes(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n episode slots: uniform, or with priority energy in proportion to energy + ENERGY_FLOOR. (n,)"""
+        if self.priority == "uniform":
+            return rng.integers(0, self.size, size=n)
+        weights = np.cumsum(self.energy[: self.size] + self.ENERGY_FLOOR)
+        return np.minimum(np.searchsorted(weights, rng.random(n) * weights[-1], side="right"), self.size - 1)
 
     def sample_n_step(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator, steps: int,
                       gamma: float) -> tuple[Batch, np.ndarray]:
@@ -90,7 +121,7 @@ class EpisodeReplay:
         observation to bootstrap from. -> (batch, its bootstrap discount (n,))."""
         if self.size == 0:
             raise RuntimeError("sample() on an empty replay buffer")
-        ep = rng.integers(0, self.size, size=n)
+        ep = self.episodes(n, rng)
         t = rng.integers(0, self.horizon, size=n)
         b = self.gather(ep, t, her, reward_fn, rng)
         ret, boot_obs, discount = self.n_step(ep, t, b.goal, steps, gamma, reward_fn)
@@ -147,6 +178,7 @@ class EpisodeReplay:
             "achieved": self.achieved[:s].copy(),
             "desired": self.desired[:s].copy(),
             "actions": self.actions[:s].copy(),
+            "energy": self.energy[:s].copy(),
             "n_episodes": self.n_episodes,
         }
 
@@ -158,6 +190,10 @@ class EpisodeReplay:
         self.achieved[:s] = state["achieved"]
         self.desired[:s] = state["desired"]
         self.actions[:s] = state["actions"]
+        if "energy" in state:  # checkpoints written before the energy priority lack it
+            self.energy[:s] = state["energy"]
+        elif self.priority == "energy":
+            self.energy[:s] = trajectory_energy(self.achieved[:s])
         self.n_episodes = int(state["n_episodes"])
 
 
@@ -168,8 +204,9 @@ class WorkerReplays:
     add / sample / size / state_dict; `add(episodes, worker)` says whose episodes they are."""
 
     def __init__(self, workers: int, capacity_steps: int, horizon: int, obs_dim: int, goal_dim: int,
-                 act_dim: int) -> None:
-        self.parts = [EpisodeReplay(capacity_steps, horizon, obs_dim, goal_dim, act_dim) for _ in range(workers)]
+                 act_dim: int, priority: str = "uniform") -> None:
+        self.parts = [EpisodeReplay(capacity_steps, horizon, obs_dim, goal_dim, act_dim, priority)
+                      for _ in range(workers)]
         self.horizon = horizon
 
     @property

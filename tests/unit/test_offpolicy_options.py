@@ -190,3 +190,28 @@ def test_n_step_is_an_option_of_the_agent_and_her_bc_refuses_it():
     from agents.her_bc import HerBCConfig
     with pytest.raises(ValueError, match="n_step must be 1"):
         HerBCConfig(demos="x", n_step=2)
+
+
+def test_energy_priority_draws_episodes_in_which_the_object_moved():
+    """EBP: an episode whose object is pushed along has energy; one at rest only the floor: drawn in proportion."""
+    from testbed.replay import trajectory_energy
+
+    task, rng = TASKS["FetchPush"], np.random.default_rng(5)
+    still, pushed = _episodes(task, 1, rng), _episodes(task, 1, rng)
+    still.achieved[:] = 0.4
+    pushed.achieved[:] = 0.4
+    pushed.achieved[0, 10:21, 0] += np.linspace(0, 0.1, 11)  # 10 cm in 10 steps: 0.25 m/s, then at rest
+    pushed.achieved[0, 21:, 0] += 0.1
+    energy = trajectory_energy(np.concatenate([still.achieved, pushed.achieved]))
+    assert energy[0] == 0 and energy[1] == pytest.approx(0.5 * 0.25**2, rel=1e-3)  # rest -> 0.25 m/s, once
+    replay = EpisodeReplay(10_000, task.horizon, task.obs_dim, task.goal_dim, task.act_dim, "energy")
+    replay.add(still)
+    replay.add(pushed)
+    drawn = replay.episodes(100_000, rng)
+    expected = (energy[1] + replay.ENERGY_FLOOR) / (energy.sum() + 2 * replay.ENERGY_FLOOR)
+    assert (drawn == 1).mean() == pytest.approx(expected, abs=0.01)
+    other = EpisodeReplay(10_000, task.horizon, task.obs_dim, task.goal_dim, task.act_dim, "energy")
+    other.load_state_dict(replay.state_dict())
+    np.testing.assert_array_equal(other.energy[:2], replay.energy[:2])
+    with pytest.raises(ValueError, match="replay_priority"):
+        OffPolicyConfig(replay_priority="td")
