@@ -114,13 +114,12 @@ class DDPGfDAgent(OffPolicyAgent):
         self.critic_step(critic_loss)
         losses = {"critic_loss": critic_loss.detach().item(), "q_mean": q.detach().mean().item(),
                   "demo_fraction": float(is_demo.mean())}
-        grad_sq = torch.zeros_like(q)
+        # the priority's actor-gradient term on every update (also those where the actor waits: critic_warmup)
+        pi = self.nets.actor(x)
+        pi_leaf = pi.detach().requires_grad_(True)
+        grad_a = torch.autograd.grad(self.nets.critic(x, pi_leaf)[0].sum(), pi_leaf)[0]
+        grad_sq = (grad_a**2).sum(-1)
         if self.actor_due():
-            pi = self.nets.actor(x)
-            pi_leaf = pi.detach().requires_grad_(True)
-            q_pi = self.nets.critic(x, pi_leaf)[0]
-            grad_a = torch.autograd.grad(q_pi.sum(), pi_leaf)[0]
-            grad_sq = (grad_a**2).sum(-1)
             actor_loss = -self.nets.critic(x, pi)[0].mean() + cfg.action_l2 * (pi**2).mean()
             self.actor_step(actor_loss)
             losses["actor_loss"] = actor_loss.detach().item()

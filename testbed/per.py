@@ -12,15 +12,22 @@ import numpy as np
 
 
 class SumTree:
-    """Non-negative priorities on `capacity` leaves; internal nodes hold the sums of their children."""
+    """Non-negative priorities on `capacity` leaves; internal nodes hold the sums of their children, and a
+    twin tree the minimum over their positive leaves (for importance weights normalised over the buffer)."""
 
     def __init__(self, capacity: int) -> None:
         self.n = 1 << max(0, (capacity - 1).bit_length())
         self.tree = np.zeros(2 * self.n, np.float64)
+        self.mins = np.full(2 * self.n, np.inf)
 
     @property
     def total(self) -> float:
         return float(self.tree[1])
+
+    @property
+    def min_positive(self) -> float:
+        """The smallest positive priority held (inf when none is)."""
+        return float(self.mins[1])
 
     def get(self, idx: np.ndarray) -> np.ndarray:
         """Priorities of leaves idx (N,) -> (N,)."""
@@ -30,9 +37,11 @@ class SumTree:
         """Set leaves idx (N,) to priority (N,) and refresh the sums above them."""
         i = np.asarray(idx, np.int64) + self.n
         self.tree[i] = priority
+        self.mins[i] = np.where(self.tree[i] > 0, self.tree[i], np.inf)
         i = np.unique(i // 2)
         while i.size and i[-1] >= 1:
             self.tree[i] = self.tree[2 * i] + self.tree[2 * i + 1]
+            self.mins[i] = np.minimum(self.mins[2 * i], self.mins[2 * i + 1])
             if i[-1] == 1:
                 break
             i = np.unique(i // 2)
@@ -55,6 +64,10 @@ class SumTree:
         if state["tree"].shape != self.tree.shape:
             raise ValueError("priority tree does not fit this capacity")
         self.tree[:] = state["tree"]
+        self.mins[self.n:] = np.where(self.tree[self.n:] > 0, self.tree[self.n:], np.inf)  # rebuilt from the leaves
+        for level in range(self.n.bit_length() - 1, 0, -1):
+            i = np.arange(1 << (level - 1), 1 << level)
+            self.mins[i] = np.minimum(self.mins[2 * i], self.mins[2 * i + 1])
 
 
 def sample_slots(tree: SumTree, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -64,7 +77,8 @@ def sample_slots(tree: SumTree, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def importance_weights(tree: SumTree, slots: np.ndarray, held: int, beta: float) -> np.ndarray:
-    """(held * P(slot))^-beta, scaled so the largest in the batch is 1. -> (N,) float32."""
-    p = tree.get(slots) / tree.total
-    w = (held * np.maximum(p, 1e-12)) ** (-beta)
-    return (w / w.max()).astype(np.float32)
+    """(held * P(slot))^-beta, divided by the largest weight any held slot could get, that of the smallest
+    priority (Schaul et al.; Vecerik et al.'s DDPGfD), so weights do not move with the batch. -> (N,) float32."""
+    p = np.maximum(tree.get(slots) / tree.total, 1e-12)
+    p_min = max(tree.min_positive / tree.total, 1e-12)
+    return ((p / p_min) ** (-beta)).astype(np.float32)

@@ -29,6 +29,15 @@ def test_sampling_follows_priorities_and_weights_correct_them():
     assert np.allclose(freq, [1 / 6, 2 / 6, 3 / 6, 0.0], atol=0.01)
     w = importance_weights(tree, np.array([0, 1, 2]), held=3, beta=1.0)
     assert np.allclose(w, [1.0, 0.5, 1 / 3])  # (N P)^-1, scaled to max 1
+    # normalised by the buffer's largest weight (its smallest priority), not the batch's: a batch without
+    # slot 0 keeps the same weights
+    assert np.allclose(importance_weights(tree, np.array([1, 2]), held=3, beta=1.0), [0.5, 1 / 3])
+    assert tree.min_positive == 1.0
+    tree.set(np.array([0]), np.array([0.0]))  # an emptied leaf does not count as the smallest
+    assert tree.min_positive == 2.0
+    other = SumTree(4)
+    other.load_state_dict(tree.state_dict())
+    assert other.min_positive == 2.0
 
 
 def test_n_step_return_matches_a_loop_and_stops_at_the_horizon():
