@@ -26,10 +26,11 @@ def _run(agent: str, root: Path, epochs: int, *overrides: str) -> list[dict]:
 
 
 def test_her_bc_learns_pick_and_place_faster_than_ddpg_her(pnp_demos):
-    # 3,000 env steps each, same seed: far too few for ddpg_her, enough for the demos to show
-    # (bench/demos_pickandplace.py, seed 0, per 1,000 steps: her_bc 0.1 0.6 0.3, ddpg_her 0.0 0.2 0.0)
-    with_demos = [r["test_success_rate"] for r in _run("her_bc", pnp_demos, 3)]
-    alone = [r["test_success_rate"] for r in _run("ddpg_her", pnp_demos, 3)]
+    # 5,000 env steps each, same seed: far too few for ddpg_her, enough for the demos to show
+    # (bench/demos_pickandplace.py, seed 0: her_bc 0.9 at 5,000; 3,000 steps proved too few to tell apart
+    # reliably: 0.6 at 2,000 once, 0.3 in another draw of the same seed's trajectories)
+    with_demos = [r["test_success_rate"] for r in _run("her_bc", pnp_demos, 5)]
+    alone = [r["test_success_rate"] for r in _run("ddpg_her", pnp_demos, 5)]
     assert max(with_demos) >= 0.5, (with_demos, alone)
     assert np.mean(with_demos) >= np.mean(alone) + 0.15, (with_demos, alone)  # more success per env step
 
