@@ -73,6 +73,9 @@ def test_agents_command_shows_a_tasks_values():
 def test_ddpg_her_ships_tuned_multi_worker_settings_but_not_for_reach():
     push = resolve("FetchPush", "ddpg_her", 0, [], Budget(epochs=1), Path("unused"))
     assert push.settings == "tuned" and push.agent_cfg.workers == 2 and push.train_cfg.n_test == 20
+    assert (push.agent_cfg.n_step, push.agent_cfg.replay_priority) == (3, "energy")
+    hand = resolve("HandManipulateBlockRotateZ", "ddpg_her", 0, [], Budget(epochs=1), Path("unused")).agent_cfg
+    assert (hand.workers, hand.n_step, hand.replay_priority) == (2, 1, "uniform")
     reach = resolve("FetchReach", "ddpg_her", 0, [], Budget(epochs=1), Path("unused"))
     assert reach.agent_cfg == OffPolicyConfig() and reach.settings_applied == ()
 
