@@ -24,11 +24,19 @@ from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
+from world_models.common import episode_transitions
 from world_models.cost import CostConfig, make_cost
 from world_models.registry import get_model
 
 SAMPLING = ("random", "cem", "icem", "mppi")
 CASADI = "casadi"
+
+
+def model_from_settings(name: str, settings: str, task: Task, seed: int) -> Any:
+    """World model `name` for `task`, its config from comma-separated field=value `settings` (checked)."""
+    spec = get_model(name)
+    cfg = build(spec.config_cls, split_overrides(_settings(settings), {"m": spec.config_cls})["m"], f"model {name}")
+    return spec.make(task, cfg, seed)
 
 
 def _settings(text: str) -> list[str]:
@@ -96,10 +104,7 @@ class MPCAgent:
         if task.goal_dim == 0:
             raise UserError(f"mpc agents plan towards goals; {task.name} has none")
         self.task, self.cfg, self.seed = task, cfg, seed
-        spec = get_model(model)
-        self.model_cfg = build(spec.config_cls, split_overrides(_settings(cfg.model_settings),
-                                                                {"m": spec.config_cls})["m"], f"model {model}")
-        self.model = spec.make(task, self.model_cfg, seed)
+        self.model = model_from_settings(model, cfg.model_settings, task, seed)
         self.on_states = bool(getattr(self.model, "uses_state", False))  # plans on MuJoCo states
         if cfg.planner == CASADI and model != "mlp":
             raise UserError(f"planner casadi needs the mlp model written as a casadi expression, not {model!r}")
@@ -154,12 +159,9 @@ class MPCAgent:
                             goal_dim=self.task.goal_dim, dynamics=self.model.to_casadi, stage_cost=stage_cost)
 
     def _transitions(self) -> Transitions:
-        obs = np.concatenate([e.obs for e in self.data])  # (N_ep, T+1, D)
-        act = np.concatenate([e.actions for e in self.data])
-        (n, t), d, a = act.shape[:2], obs.shape[-1], act.shape[-1]
         # episode ids follow the order of collection, so each keeps its side of the held-out split
-        return Transitions(obs[:, :-1].reshape(-1, d), act.reshape(-1, a), obs[:, 1:].reshape(-1, d),
-                           np.repeat(np.arange(n), t))
+        return episode_transitions(np.concatenate([e.obs for e in self.data]),
+                                   np.concatenate([e.actions for e in self.data]))
 
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
         while not budget.reached(self.epoch, collector.env_steps):

@@ -20,16 +20,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agents.mpc import _settings
+from agents.mpc import model_from_settings
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from planners.icem import ICEM, ICEMConfig
-from testbed.config import build, require_positive, split_overrides
+from testbed.config import require_positive
 from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Obs
+from world_models.common import episode_transitions
 from world_models.cost import CostConfig, make_cost
-from world_models.registry import get_model
 
 RULES = ("ddpg", "td3")
 """critics with a deterministic actor, whose value at the horizon is Q(s, pi(s))"""
@@ -88,10 +88,7 @@ class MPCValueAgent(OffPolicyAgent):
             raise UserError(f"mpc_value plans towards goals; {task.name} has none")
         super().__init__(task, cfg, cfg.rule, seed)
         self.cfg: MPCValueConfig = cfg
-        spec = get_model(cfg.model)
-        model_cfg = build(spec.config_cls, split_overrides(_settings(cfg.model_settings), {"m": spec.config_cls})["m"],
-                          f"model {cfg.model}")
-        self.model = spec.make(task, model_cfg, seed)
+        self.model = model_from_settings(cfg.model, cfg.model_settings, task, seed)
         self.planner_cfg = ICEMConfig(horizon=cfg.horizon, population=cfg.population, iterations=cfg.iterations,
                                       elites=cfg.elites)
         self.planners: list[ICEM] = []
@@ -174,9 +171,7 @@ class MPCValueAgent(OffPolicyAgent):
     def transitions(self) -> Transitions:
         """Every stored transition, with its episode's replay slot as the id of the held-out split."""
         obs, _, _, act = self.replay.all_episodes()
-        (n, t), d, a = act.shape[:2], obs.shape[-1], act.shape[-1]
-        return Transitions(obs[:, :-1].reshape(-1, d), act.reshape(-1, a), obs[:, 1:].reshape(-1, d),
-                           np.repeat(np.arange(n), t))
+        return episode_transitions(obs, act)
 
     # checkpoints ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

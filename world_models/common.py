@@ -64,6 +64,14 @@ def model_inputs(obs: Tensor, action: Tensor, obs_dim: int, act_dim: int, dtype:
     return torch.cat([obs.to(dtype), action.to(dtype).clamp(-1.0, 1.0)], dim=1)
 
 
+def episode_transitions(obs: np.ndarray, actions: np.ndarray) -> Transitions:
+    """The N * T transitions of N whole episodes, obs (N, T+1, D) and actions (N, T, A), with episode ids
+    0..N-1 in the order given (keep the order stable as data grow: the held-out split keys on the ids)."""
+    (n, t), d, a = actions.shape[:2], obs.shape[-1], actions.shape[-1]
+    return Transitions(obs[:, :-1].reshape(-1, d), actions.reshape(-1, a), obs[:, 1:].reshape(-1, d),
+                       np.repeat(np.arange(n), t))
+
+
 def split_data(data: Transitions, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Train and validation row indices: by whole episodes when data.episode is given (held_out), else
     a random split by transition (data without episodes, e.g. toy systems)."""

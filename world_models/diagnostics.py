@@ -21,6 +21,7 @@ from testbed.collect import Collector
 from testbed.protocols import Transitions, WorldModel
 from testbed.tasks import Task
 from testbed.types import Episodes
+from world_models.common import episode_transitions
 from world_models.rollout import rollout
 
 
@@ -73,11 +74,7 @@ def model_obs(model: WorldModel, episodes: Episodes) -> np.ndarray:
 
 def transitions(model: WorldModel, episodes: Episodes) -> Transitions:
     """All N * T transitions of the episodes, in the model's observation space, with episode ids 0..N-1."""
-    obs = model_obs(model, episodes)
-    a = episodes.actions
-    n, t = a.shape[:2]
-    return Transitions(obs[:, :-1].reshape(-1, obs.shape[-1]), a.reshape(-1, a.shape[-1]),
-                       obs[:, 1:].reshape(-1, obs.shape[-1]), np.repeat(np.arange(n), t))
+    return episode_transitions(model_obs(model, episodes), episodes.actions)
 
 
 def kstep_errors(model: WorldModel, episodes: Episodes, horizon: int, generator: torch.Generator | None = None,
