@@ -1,13 +1,15 @@
 """Time one plan of the sampling planners on a PETS-sized model cost, and one IPOPT MPC solve.
 
-    python bench/plan_speed.py [--threads 2] [--repeats 10] [--particles 1 5] [--skip-casadi]
+    python bench/plan_speed.py [--threads 2] [--repeats 10] [--particles 1 5] [--dtype float32 bfloat16]
+                               [--skip-casadi]
 
-model cost: a synthetic FetchPush rollout (D=25, A=4): a 5-member ensemble of 4 hidden layers of 200
-SiLU units (PETS' size; inputs D + A = 29, outputs mean and log-variance, 2 x D) steps P x particles
-states through the 15 horizon steps, the rows split evenly over the members (as PETS' trajectory
-sampling does; padded to a multiple of 5), and the cost
-is the squared distance of the predicted achieved goal to a goal, summed over steps, averaged over
-particles. trivial cost: sum of squared actions, so the figure is the planner's own overhead.
+model cost: a FetchPush rollout (D=25, A=4) of the testbed's EnsembleModel at PETS' size: 5 members
+(all elites) of 4 hidden layers of 200 SiLU units (inputs D + A = 29, outputs mean and log-variance,
+2 x D) step P x particles states through the 15 horizon steps with TS1 propagation (rows dealt evenly
+over the members, one sample each), and the cost is the squared distance of the predicted achieved goal
+to a goal, summed over steps, averaged over particles. --dtype bfloat16 runs the layers after the first
+in bfloat16 (EnsembleConfig.plan_dtype).
+trivial cost: sum of squared actions, so the figure is the planner's own overhead.
 model alone: the model cost called iterations x on one (P, H, A) batch without a planner.
 casadi: a FetchReach-sized MPC (D=10, A=4, H=10, a residual 2 x 64 tanh MLP), warm-started solves.
 """
@@ -15,6 +17,7 @@ casadi: a FetchReach-sized MPC (D=10, A=4, H=10, a residual 2 x 64 tanh MLP), wa
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 
@@ -23,36 +26,39 @@ import numpy as np
 import torch
 
 from planners import CasadiConfig, CasadiMPC, CEMConfig, ICEMConfig, MPPIConfig, RandomConfig, make_planner
+from testbed.protocols import Transitions
+from testbed.tasks import get_task
+from world_models.ensemble import PLAN_DTYPES, EnsembleConfig, EnsembleModel
 
-D, A, G, H, POP, ITERS, MEMBERS, HIDDEN, LAYERS = 25, 4, 3, 15, 500, 5, 5, 200, 4
+D, A, H, POP, ITERS, MEMBERS, HIDDEN, LAYERS = 25, 4, 15, 500, 5, 5, 200, 4
 
 
-def ensemble_cost(particles: int, generator: torch.Generator):
-    """A TrajectoryCost (P, H, A) -> (P,) that rolls a random PETS-sized ensemble forward."""
-    sizes = [D + A] + [HIDDEN] * LAYERS + [2 * D]
-    weights = [torch.randn(MEMBERS, i, o, generator=generator) / i**0.5 for i, o in zip(sizes[:-1], sizes[1:])]
-    biases = [torch.zeros(MEMBERS, 1, o) for o in sizes[1:]]
-    obs = torch.randn(D, generator=generator) * 0.1
-    goal = torch.randn(G, generator=generator) * 0.1
+def ensemble_cost(particles: int, dtype: str, seed: int = 0):
+    """A TrajectoryCost (P, H, A) -> (P,) that rolls a PETS-sized EnsembleModel of FetchPush forward.
+
+    The model is the testbed's own (5 members, all elites, 4 x 200 SiLU, TS1 propagation, `plan_dtype`
+    = dtype), fitted for one epoch on random FetchPush-shaped data: only its size matters for speed."""
+    task = get_task("FetchPush")
+    cfg = EnsembleConfig(members=MEMBERS, elites=MEMBERS, hidden=HIDDEN, layers=LAYERS, max_epochs=1,
+                         plan_dtype=dtype)
+    model = EnsembleModel(task, cfg, seed=seed)
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(2000, D)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(2000, A)).astype(np.float32)
+    model.fit(Transitions(obs, act, obs + 0.01 * rng.normal(size=obs.shape).astype(np.float32)))
+    obs0 = torch.as_tensor(obs[0])
+    goal = model.achieved(obs0) + 0.1
+    gen = torch.Generator().manual_seed(seed)
 
     def cost(seqs: torch.Tensor) -> torch.Tensor:
         p = seqs.shape[0]
-        rows = p * particles
-        per = -(-rows // MEMBERS)  # rows per member, rounded up
-        act = torch.zeros(MEMBERS * per, H, A)
-        act[:rows] = seqs.repeat_interleave(particles, 0)
-        act = act.view(MEMBERS, per, H, A)
-        x = obs.expand(MEMBERS, per, D).contiguous()
-        total = torch.zeros(MEMBERS, per)
+        acts = seqs.repeat_interleave(particles, 0)
+        x = obs0.expand(p * particles, D)
+        total = torch.zeros(p * particles)
         for h in range(H):
-            z = torch.cat([x, act[:, :, h]], -1)
-            for i, (w, b) in enumerate(zip(weights, biases)):
-                z = torch.baddbmm(b, z, w)
-                if i < LAYERS:
-                    z = torch.nn.functional.silu(z)
-            x = x + z[..., :D]  # the mean of the predicted change; the log-variance half is unused here
-            total += ((x[..., 3:6] - goal) ** 2).sum(-1)
-        return total.reshape(-1)[:rows].reshape(p, particles).mean(1)
+            x = model.step(x, acts[:, h], gen)
+            total += (model.achieved(x) - goal).square().sum(-1)
+        return total.view(p, particles).mean(1)
 
     return cost
 
@@ -113,6 +119,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--particles", type=int, nargs="+", default=[1, 5])
+    p.add_argument("--dtype", nargs="+", default=["float32", "bfloat16"], choices=list(PLAN_DTYPES))
     p.add_argument("--skip-casadi", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -127,10 +134,11 @@ def main() -> None:
     for name, cfg in planners.items():
         ms = time_plan(make_planner(name, cfg, A, 0), trivial, args.repeats)
         print(f"{name:6s} trivial cost (planner overhead): {ms:7.2f} ms/plan")
-    for particles in args.particles:
-        cost = ensemble_cost(particles, torch.Generator().manual_seed(0))
+    for dtype, particles in itertools.product(args.dtype, args.particles):
+        cost = ensemble_cost(particles, dtype)
         model = time_model(cost, ITERS, args.repeats)
-        print(f"particles={particles} ({POP * particles} rows per step): model alone x{ITERS}: {model:7.1f} ms")
+        print(f"{dtype}, particles={particles} ({POP * particles} rows per step): model alone x{ITERS}: "
+              f"{model:7.1f} ms")
         for name, cfg in planners.items():
             ms = time_plan(make_planner(name, cfg, A, 0), cost, args.repeats)
             print(f"  {name:6s} model cost: {ms:7.1f} ms/plan")

@@ -39,6 +39,7 @@ from world_models.common import (
 from world_models.normalize import Standardizer, carry_over
 
 PROPAGATIONS = ("ts1", "tsinf", "mean")
+PLAN_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 _ACT = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
 _ACT_INPLACE = {"silu": lambda x: F.silu(x, inplace=True), "relu": torch.relu_, "tanh": torch.tanh_}
 
@@ -82,6 +83,10 @@ class EnsembleConfig:
     warm_start: bool = True
     """a later fit continues from the current weights, carried over exactly to the refitted standardisers;
     else it restarts"""
+    plan_dtype: str = "float32"
+    """dtype of the hidden and output layers in no-grad prediction (planning): float32, or bfloat16, which
+    runs ~1.5x faster at PETS size on CPUs with AMX/AVX512-BF16 at ~0.5% relative error in the predicted
+    delta; the first layer (raw inputs, folded standardisation) and the propagated state stay float32"""
 
     def __post_init__(self) -> None:
         require_positive(self, "members", "elites", "hidden", "layers", "batch_size", "max_epochs", "patience")
@@ -89,6 +94,7 @@ class EnsembleConfig:
             raise ValueError(f"elites must be <= members ({self.members}), not {self.elites}")
         require_choice(self, "activation", list(_ACT))
         require_choice(self, "propagation", PROPAGATIONS)
+        require_choice(self, "plan_dtype", list(PLAN_DTYPES))
         require_fraction(self, "val_fraction")
         if self.lr <= 0 or self.min_std <= 0 or self.min_input_std <= 0 or self.weight_decay < 0 \
                 or self.logvar_penalty < 0:
@@ -125,10 +131,11 @@ class EnsembleNet(nn.Module):
         return self.forward_with(ws, bs, x)
 
     def forward_with(self, ws: list[Tensor], bs: list[Tensor], x: Tensor) -> tuple[Tensor, Tensor]:
+        """Each layer runs in its weights' dtype; the outputs come back in the bounds' dtype."""
         act = self.act if torch.is_grad_enabled() else self.act_  # in place when no graph is built
         for w, b in zip(ws[:-1], bs[:-1]):
-            x = act(torch.baddbmm(b, x, w))
-        y = torch.baddbmm(bs[-1], x, ws[-1])
+            x = act(torch.baddbmm(b, x.to(w.dtype), w))
+        y = torch.baddbmm(bs[-1], x.to(ws[-1].dtype), ws[-1]).to(self.max_logvar.dtype)
         mean, raw = y[..., :self.out], y[..., self.out:]
         logvar = self.max_logvar - F.softplus(self.max_logvar - raw)
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
@@ -267,6 +274,8 @@ class EnsembleModel:
             ws[0] = ws[0] / sd[:, None]
             ws[-1][..., :d] *= self.y_norm.std
             bs[-1][..., :d] = bs[-1][..., :d] * self.y_norm.std + self.y_norm.mean
+            low = PLAN_DTYPES[self.cfg.plan_dtype]  # layers after the first; raw inputs need float32
+            ws[1:], bs[1:] = [w.to(low) for w in ws[1:]], [b.to(low) for b in bs[1:]]
             self._elite_params = ([w.contiguous() for w in ws], [b.contiguous() for b in bs])
         return self._elite_params
 

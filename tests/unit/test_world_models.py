@@ -103,6 +103,23 @@ def test_ensemble_fits_and_is_more_uncertain_off_the_data():
     torch.testing.assert_close(fast_var, grad_var.detach(), atol=1e-9, rtol=1e-4)
 
 
+def test_ensemble_bfloat16_planning_path_stays_close_to_float32():
+    model = _toy_ensemble("mean")
+    test = toy_data(200, 6)
+    obs, act = t32(test.obs), t32(test.action)
+    full_mean, full_var = model.predict(obs, act)
+    model.cfg = dataclasses.replace(model.cfg, plan_dtype="bfloat16")
+    model._elite_params = None  # the cached planning weights are rebuilt in the new dtype
+    low_mean, low_var = model.predict(obs, act)
+    assert low_mean.dtype == torch.float32 and model._elites()[0][1].dtype == torch.bfloat16
+    assert not torch.equal(low_mean, full_mean)  # really computed in bfloat16
+    err = (low_mean - full_mean).norm() / full_mean.norm()
+    assert err < 0.02, err
+    assert ((low_var / full_var).log().abs() < 0.1).all()
+    with pytest.raises(ValueError, match="plan_dtype"):
+        EnsembleConfig(plan_dtype="float16")
+
+
 def test_ensemble_propagation_modes_use_the_elites_as_documented():
     model = _toy_ensemble("tsinf")
     with torch.no_grad():  # silence the aleatoric noise, so a step shows which elite produced it
