@@ -4,7 +4,8 @@ An off-policy actor-critic with HER (DDPG or TD3, agents/offpolicy.py, its cycle
 learns from the real transitions; a world model (ensemble by default) is refitted on the same replay
 every `refit_every` cycles. Once the model is fitted, every action comes from an iCEM plan per env: a
 sequence is scored by its H-step model rollout's (shaped) task reward plus gamma^H times the critic's
-value Q(s_H, pi(s_H), g) at the end (world_models.cost.make_cost with a terminal), and every plan also
+value Q(s_H, pi(s_H), g) at the end (world_models.cost.make_batched_cost with a terminal: the plans of all
+envs share each model rollout, planners.base.plan_together), and every plan also
 scores `proposals` sequences of the actor rolled out in the model (one clean, the rest with noise). While
 exploring, the planned action gets the actor's exploration (Gaussian noise_eps, random_eps uniform
 actions). Before the first fit the actor acts, as in ddpg_her.
@@ -22,6 +23,7 @@ from torch import Tensor
 
 from agents.mpc import model_from_settings
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from planners.base import plan_together
 from planners.icem import ICEM, ICEMConfig
 from testbed.config import require_positive
 from testbed.errors import UserError
@@ -29,7 +31,7 @@ from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Obs
 from world_models.common import episode_transitions
-from world_models.cost import CostConfig, make_cost
+from world_models.cost import CostConfig, make_batched_cost
 
 RULES = ("ddpg", "td3")
 """critics with a deterministic actor, whose value at the horizon is Q(s, pi(s))"""
@@ -109,14 +111,13 @@ class MPCValueAgent(OffPolicyAgent):
         elif episode_start:
             for p in self.planners:
                 p.reset()
-        actions = np.zeros((b, self.task.act_dim), np.float32)
         proposals = self.proposals(obs["observation"], obs["desired_goal"])
-        for i, planner in enumerate(self.planners):
-            start, goal = obs["observation"][i], obs["desired_goal"][i]
-            planner.propose(proposals[i])
-            cost = make_cost(self.model, self.task, start, goal, self.cfg.particles, self.cfg.shaping, self.gen,
-                             gamma=self.gamma, terminal=lambda s, g=goal: self.cfg.value_weight * self.value(s, g))
-            actions[i] = planner.plan(cost)[0]
+        for planner, seqs in zip(self.planners, proposals):
+            planner.propose(seqs)
+        cost = make_batched_cost(self.model, self.task, obs["observation"], obs["desired_goal"], self.cfg.particles,
+                                 self.cfg.shaping, self.gen, gamma=self.gamma,
+                                 terminal=lambda s, g: self.cfg.value_weight * self.value(s, g))
+        actions = plan_together([p.steps() for p in self.planners], cost)[:, 0]
         if explore:
             actions = np.clip(actions + self.cfg.noise_eps * self.rng.standard_normal(actions.shape), -1.0, 1.0)
             take = self.rng.random((b, 1)) < self.cfg.random_eps
@@ -126,14 +127,14 @@ class MPCValueAgent(OffPolicyAgent):
     def seed_of(self, env: int) -> int:
         return int(self.rng.integers(2**31)) + env
 
-    def _inputs_t(self, obs: Tensor, goal: np.ndarray) -> Tensor:
+    def _inputs_t(self, obs: Tensor, goal: np.ndarray | Tensor) -> Tensor:
         """Normalised actor/critic inputs for predicted observations (B, D) and a goal (G,) or goals (B, G)
         -> (B, D+G)."""
-        o = obs.detach().cpu().numpy()
-        return self._inputs(o, np.broadcast_to(goal, (o.shape[0], goal.shape[-1])))
+        o, g = obs.detach().cpu().numpy(), np.asarray(goal)
+        return self._inputs(o, np.broadcast_to(g, (o.shape[0], g.shape[-1])))
 
     @torch.no_grad()
-    def value(self, obs: Tensor, goal: np.ndarray) -> Tensor:
+    def value(self, obs: Tensor, goal: np.ndarray | Tensor) -> Tensor:
         """The critic's value of predicted observations under the actor: min over critics of Q(s, pi(s), g), (B,)."""
         x = self._inputs_t(obs, goal)
         return self.nets.critic(x, self.nets.actor(x)).min(0).values.cpu()

@@ -8,6 +8,7 @@ The (P, H, A) tensor handed to the cost is a buffer the planner reuses: clone it
 
 from __future__ import annotations
 
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,6 +65,41 @@ def evaluate(cost: TrajectoryCost, samples: Tensor) -> Tensor:
         raise ValueError(f"the cost returned shape {tuple(costs.shape)}; expected ({samples.shape[0]},)")
     big = torch.finfo(costs.dtype).max
     return torch.nan_to_num(costs.float(), nan=big, posinf=big)
+
+
+PlanSteps = Generator[Tensor, Tensor, np.ndarray]
+"""A plan as a generator (ICEM.steps): yields samples (N, H, A), is sent their costs (N,), returns (H, A)."""
+
+
+def drive(steps: PlanSteps, cost: TrajectoryCost) -> np.ndarray:
+    """Run one planner's steps to the end against `cost`: the plan (H, A)."""
+    samples = next(steps)
+    while True:
+        try:
+            samples = steps.send(evaluate(cost, samples))
+        except StopIteration as done:
+            return done.value
+
+
+@torch.no_grad()
+def plan_together(steps: list[PlanSteps], cost: Callable[[Tensor, Tensor], Tensor]) -> np.ndarray:
+    """The plans of E planners whose iterations go in lockstep, each iteration's samples of all of them
+    scored in one call cost(samples (N, H, A), env (N,) int) -> (N,), env[n] the planner sample n came
+    from (world_models.cost.make_batched_cost). -> plans (E, H, A)."""
+    plans: list[np.ndarray | None] = [None] * len(steps)
+    pending = {e: next(s) for e, s in enumerate(steps)}
+    while pending:
+        order = list(pending)
+        samples = torch.cat([pending[e] for e in order])
+        env = torch.repeat_interleave(torch.tensor(order), torch.tensor([len(pending[e]) for e in order]))
+        costs = evaluate(lambda x, env=env: cost(x, env), samples).split([len(pending[e]) for e in order])
+        for e, c in zip(order, costs):
+            try:
+                pending[e] = steps[e].send(c)
+            except StopIteration as done:
+                plans[e] = done.value
+                del pending[e]
+    return np.stack(plans)
 
 
 class SamplingPlanner:

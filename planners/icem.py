@@ -12,13 +12,14 @@ shifted by one step, with the std reset to init_std. Samples are clipped to [-1,
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from planners.base import SamplingConfig, SamplingPlanner, evaluate, require_fraction, shift
+from planners.base import SamplingConfig, SamplingPlanner, drive, require_fraction, shift
 from testbed.protocols import TrajectoryCost
 
 
@@ -119,8 +120,13 @@ class ICEM(SamplingPlanner):
             return None
         return shift(self._elites[: self.n_keep], self.cfg.shift_fill)
 
-    @torch.no_grad()
     def plan(self, cost: TrajectoryCost) -> np.ndarray:
+        return drive(self.steps(), cost)
+
+    @torch.no_grad()
+    def steps(self) -> Generator[Tensor, Tensor, np.ndarray]:
+        """The plan as a generator: yields each iteration's samples (N, H, A), is sent their costs (N,), and
+        returns the plan (H, A), so several planners can share one cost call (planners.base.plan_together)."""
         cfg = self.cfg
         mean = self.initial_mean()
         std = torch.full_like(mean, cfg.init_std)
@@ -138,7 +144,7 @@ class ICEM(SamplingPlanner):
             if i == len(sizes) - 1:
                 parts.append(mean[None])
             samples = torch.cat(parts)
-            costs = evaluate(cost, samples)
+            costs = yield samples
             order = torch.topk(costs, cfg.elites, largest=False, sorted=True).indices
             elites = samples[order]
             if costs[order[0]].item() < best_cost:

@@ -89,7 +89,7 @@ def reach_target(task: Task, achieved: Tensor, goal: Tensor, gripper: Tensor) ->
     behind the object on the horizontal line from the goal, `standoff` from its centre so the fingers sit
     outside it, and until the gripper is within DESCEND_WITHIN of that spot, HOVER above it, so the way
     there passes over the object, never through it (Push, Slide; as the scripted expert moves).
-    achieved (..., 3), goal (3,), gripper (..., 3) -> (..., 3)."""
+    achieved (..., 3), goal (3,) or broadcastable to achieved, gripper (..., 3) -> (..., 3)."""
     if task.grasps:
         return achieved
     away = (achieved - goal)[..., :2]
@@ -98,6 +98,10 @@ def reach_target(task: Task, achieved: Tensor, goal: Tensor, gripper: Tensor) ->
     far = torch.linalg.vector_norm(gripper[..., :2] - behind, dim=-1, keepdim=True)
     lift = HOVER * torch.sigmoid((far - DESCEND_WITHIN) / 0.0025)  # ~0 within 1 cm, ~HOVER beyond 3 cm
     return torch.cat([behind, achieved[..., 2:] + lift], dim=-1)
+
+
+BatchedCost = Callable[[Tensor, Tensor], Tensor]
+"""cost(actions (P, H, A), env (P,) int) -> (P,): the cost of each sequence planned from start env[p]."""
 
 
 def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,
@@ -112,35 +116,52 @@ def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int
 
     A model whose `deterministic` attribute is true (mlp, mujoco, gp with step_mode mean, ensemble
     with propagation mean) gives identical particles, so it is rolled out once per sequence."""
+    starts, goals = np.asarray(obs)[None], np.asarray(goal)[None]
+    value = None if terminal is None else (lambda s, g: terminal(s))
+    batched = make_batched_cost(model, task, starts, goals, particles, shaping, generator, risk, gamma, value)
+    return lambda actions: batched(actions, torch.zeros(actions.shape[0], dtype=torch.long))
+
+
+def make_batched_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,
+                      shaping: str = CostConfig.shaping, generator: torch.Generator | None = None,
+                      risk: float = CostConfig.risk, gamma: float = 1.0,
+                      terminal: Callable[[Tensor, Tensor], Tensor] | None = None) -> BatchedCost:
+    """make_cost for E planning problems at once, so the plans of E envs share one model rollout:
+    starts `obs` (E, D), goals `goal` (E, G); the closure takes the sequences (P, H, A) and the problem
+    each belongs to, env (P,), and `terminal` takes the predicted obs (B, D) and their goals (B, G)."""
     cfg = CostConfig(particles, shaping, risk)  # validates
     R.require_goals(task)
     n_part = 1 if getattr(model, "deterministic", False) else cfg.particles
     dtype = getattr(model, "dtype", torch.float32)
-    obs_t = torch.as_tensor(np.asarray(obs), dtype=dtype).reshape(-1)
-    goal_t = torch.as_tensor(np.asarray(goal), dtype=dtype).reshape(-1)
-    if goal_t.shape[0] != task.goal_dim:
-        raise ValueError(f"goal must have {task.goal_dim} entries for {task.name}, got {goal_t.shape[0]}")
+    obs_t = torch.as_tensor(np.asarray(obs), dtype=dtype)
+    goal_t = torch.as_tensor(np.asarray(goal), dtype=dtype)
+    if goal_t.ndim != 2 or goal_t.shape[1] != task.goal_dim or obs_t.shape[0] != goal_t.shape[0]:
+        raise ValueError(f"goals must be (E, {task.goal_dim}) for {task.name}, one per start; got "
+                         f"{tuple(goal_t.shape)} for {obs_t.shape[0]} starts")
     dense = cfg.shaping != "none" and task.reward_type == "sparse"
     reach = cfg.shaping == "reach" and task.gripper_slice is not None
 
     @torch.no_grad()
-    def cost(actions: Tensor) -> Tensor:
+    def cost(actions: Tensor, env: Tensor) -> Tensor:
         p = actions.shape[0]
         acts = actions.to(dtype).repeat_interleave(n_part, dim=0)  # (P * particles, H, A)
-        traj = rollout(model, obs_t.expand(acts.shape[0], -1), acts, generator)
+        rows = env.repeat_interleave(n_part)
+        traj = rollout(model, obs_t[rows], acts, generator)
         ach = model.achieved(traj[:, 1:])  # (B, H, G)
-        r = R.reward(task, ach, goal_t)
+        goals = goal_t[rows]
+        g = goals[:, None]  # (B, 1, G), against every step
+        r = R.reward(task, ach, g)
         if dense:
-            r = r - R.goal_distance(task, ach, goal_t)
+            r = r - R.goal_distance(task, ach, g)
         if reach:
             grip = model.gripper(traj[:, 1:])
-            r = r - torch.linalg.vector_norm(grip - reach_target(task, ach, goal_t, grip), dim=-1)
+            r = r - torch.linalg.vector_norm(grip - reach_target(task, ach, g, grip), dim=-1)
         h = r.shape[1]
         if gamma != 1.0:
             r = r * gamma ** torch.arange(h, dtype=r.dtype)
         score = r.sum(1)
         if terminal is not None:
-            score = score + gamma**h * terminal(traj[:, -1]).to(score.dtype)
+            score = score + gamma**h * terminal(traj[:, -1], goals).to(score.dtype)
         out = -score.view(p, n_part).mean(1)
         if cfg.risk and n_part > 1:
             spread = ach.reshape(p, n_part, *ach.shape[1:]).std(1)  # (P, H, G)

@@ -21,6 +21,7 @@ from planners import (
     RandomConfig,
     make_planner,
 )
+from planners.base import plan_together
 from planners.icem import coloured_noise, coloured_scales
 from testbed.config import field_docs
 from testbed.errors import UserError
@@ -439,3 +440,23 @@ def test_icem_scores_proposed_sequences_in_its_first_iteration():
     np.testing.assert_allclose(proposed.plan(cost), target.numpy(), atol=1e-6)
     with pytest.raises(ValueError, match="proposals must be"):
         proposed.propose(torch.zeros(5, 2))
+
+
+def test_icem_plans_of_several_envs_together_equal_their_plans_alone():
+    """plan_together scores every planner's samples in one cost call, and changes no plan: each env gets the
+    plan it would get alone (same seed, same warm start, same cost)."""
+    targets = [_target(seed) for seed in range(3)]
+    cfg = ICEMConfig(horizon=H, population=40, elites=8, iterations=3)
+    alone = [ICEM(cfg, A, seed=e) for e in range(3)]
+    together = [ICEM(cfg, A, seed=e) for e in range(3)]
+    calls = []
+
+    def cost(seqs, env):
+        calls.append(env.unique().tolist())
+        return ((seqs - torch.stack(targets)[env]) ** 2).sum((1, 2))
+
+    for _ in range(2):  # the second plan starts from each planner's own warm start and carried elites
+        plans = plan_together([p.steps() for p in together], cost)
+        for e, p in enumerate(alone):
+            np.testing.assert_array_equal(plans[e], p.plan(lambda seqs, e=e: ((seqs - targets[e]) ** 2).sum((1, 2))))
+    assert calls == [[0, 1, 2]] * 2 * cfg.iterations  # one call per iteration, for all envs

@@ -17,7 +17,7 @@ from world_models import diagnostics as dg
 from world_models import reward as R
 from world_models.cli import model_check
 from world_models.common import NotFittedError, split_data
-from world_models.cost import CLEARANCE, HOVER, CostConfig, make_cost, reach_target, standoff
+from world_models.cost import CLEARANCE, HOVER, CostConfig, make_batched_cost, make_cost, reach_target, standoff
 from world_models.ensemble import EnsembleConfig, EnsembleModel
 from world_models.gp import GPConfig, GPModel, GPRegressor, rbf
 from world_models.ground_truth import MujocoModel, MujocoModelConfig, state_of
@@ -260,6 +260,26 @@ def test_cost_prefers_moving_the_gripper_towards_the_goal():
     shaped = make_cost(model, task, state_of(env), far_goal, shaping="dense")(torch.tensor(seqs))
     assert shaped.min() > h and len(set(shaped.tolist())) == 3
 
+
+
+def test_a_batched_cost_scores_each_sequence_from_its_own_start_and_goal():
+    task = TASKS["FetchPush"]
+    model = MLPModel(task)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(300, task.obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(300, task.act_dim)).astype(np.float32)
+    model.fit(Transitions(obs, act, obs + 0.01 * rng.normal(size=obs.shape).astype(np.float32)))
+    starts, goals = obs[:2], rng.normal(size=(2, 3)).astype(np.float32)
+    seqs = torch.tensor(rng.uniform(-1, 1, size=(6, 4, task.act_dim)), dtype=torch.float32)
+    env = torch.tensor([0, 1, 1, 0, 1, 0])
+    value = lambda s, g: -(s[:, :3] - g).square().sum(-1)  # noqa: E731  a stand-in critic of (obs, goal)
+    batched = make_batched_cost(model, task, starts, goals, gamma=0.9, terminal=value)(seqs, env)
+    for e in (0, 1):
+        alone = make_cost(model, task, starts[e], goals[e], gamma=0.9,
+                          terminal=lambda s, g=torch.tensor(goals[e]): value(s, g))(seqs[env == e])
+        torch.testing.assert_close(batched[env == e], alone)
+    with pytest.raises(ValueError, match="one per start"):
+        make_batched_cost(model, task, starts, goals[:1])
 
 
 @pytest.mark.parametrize("name", ["FetchPush", "FetchSlide"])
