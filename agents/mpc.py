@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from planners import PLANNERS, make_planner
+from planners.base import plan_together
 from testbed.collect import Collector
 from testbed.config import build, require_positive, split_overrides
 from testbed.errors import UserError
@@ -25,7 +26,7 @@ from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
 from world_models.common import episode_transitions
-from world_models.cost import CostConfig, make_cost
+from world_models.cost import CostConfig, make_batched_cost, make_cost
 from world_models.registry import get_model
 
 SAMPLING = ("random", "cem", "icem", "mppi")
@@ -133,17 +134,27 @@ class MPCAgent:
             for p in self.planners:
                 p.reset()
         start = obs["state"] if self.on_states else obs["observation"]
-        actions = np.zeros((b, self.task.act_dim), np.float32)
-        for i, planner in enumerate(self.planners):
-            if self.cfg.planner == CASADI:
-                actions[i] = planner.plan(start[i].astype(np.float64), obs["desired_goal"][i])[0]
-                continue
-            cost = make_cost(self.model, self.task, start[i], obs["desired_goal"][i], self.cfg.particles,
-                             self.cfg.shaping, self.gen, self.cfg.risk)
-            actions[i] = planner.plan(cost)[0]
+        if all(hasattr(p, "steps") for p in self.planners):  # iCEM: the envs' plans share each model rollout
+            cost = make_batched_cost(self.model, self.task, start, obs["desired_goal"], self.cfg.particles,
+                                     self.cfg.shaping, self.gen, self.cfg.risk)
+            actions = plan_together([p.steps() for p in self.planners], cost)[:, 0]
+        else:
+            actions = self._plan_each(start, obs["desired_goal"])
         if explore and self.cfg.action_noise:
             actions += self.cfg.action_noise * self.rng.standard_normal(actions.shape).astype(np.float32)
         return np.clip(actions, -1.0, 1.0)
+
+    def _plan_each(self, start: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """One plan per env, each on its own cost (planners without steps, and casadi) -> actions (B, A)."""
+        actions = np.zeros((len(self.planners), self.task.act_dim), np.float32)
+        for i, planner in enumerate(self.planners):
+            if self.cfg.planner == CASADI:
+                actions[i] = planner.plan(start[i].astype(np.float64), goals[i])[0]
+                continue
+            cost = make_cost(self.model, self.task, start[i], goals[i], self.cfg.particles, self.cfg.shaping,
+                             self.gen, self.cfg.risk)
+            actions[i] = planner.plan(cost)[0]
+        return actions
 
     def _planner(self, i: int) -> Any:
         if self.cfg.planner != CASADI:
