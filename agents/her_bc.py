@@ -3,8 +3,10 @@
 Every update draws a batch from the agent's replay and a second batch from a replay that holds the
 demos; the critic learns on both. The actor loss adds a behaviour-cloning term on the demo batch,
 and the Q-filter keeps it only where the critic rates the demo action above the actor's own action,
-so the policy can outgrow imperfect demos. Resets to demo states (the paper's third idea) are not
-implemented.
+so the policy can outgrow imperfect demos. The paper's third idea, resets to demo states, is
+`demo_resets=p`: that fraction of training episodes starts from a recorded demo state (restored
+exactly, with the demo's goal); test episodes never do. `settings=reference` is the paper's recipe as
+openai/baselines runs it (agents/settings/her_bc.toml).
 """
 
 from __future__ import annotations
