@@ -113,7 +113,10 @@ def run_grid(preset: Preset, report_dir: Path, jobs: int, progress: GridProgress
                     progress.update(done=futures[f])
                 else:
                     progress.update(failed=(futures[f], one_line(f.exception())))
-            progress.update(running={futures[f] for f in pending if f.running()})
+            # the pool marks a future running once it is queued for a worker (up to jobs + 1 of them); the
+            # workers take them in submission order, so the first `jobs` of those are the ones at work
+            running = [futures[f] for f in futures if f in pending and f.running()][:jobs]
+            progress.update(running=set(running))
     except BaseException:  # Ctrl-C, SIGTERM: stop the running cells now (each resumes later)
         for proc in list(getattr(pool, "_processes", {}).values()):
             proc.terminate()

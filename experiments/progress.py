@@ -12,11 +12,14 @@ Cell = tuple[str, str, int]
 class GridProgress:
     """Counts a grid's cells by state and prints one line whenever the counts change.
 
-    The ETA assumes the cells still to run take as long as the finished ones did on average, with as many
-    running at once as now: remaining x (elapsed / finished). Until a cell finishes there is no ETA."""
+    The ETA goes at the pace of the finished cells, weighted by what each cell is expected to cost
+    (`weights`, e.g. the dry run's CPU-hours; 1 each when not given): elapsed x (weight of the cells not
+    finished / weight of those finished). Until a cell finishes there is no ETA."""
 
-    def __init__(self, total: int, say: Callable[[str], Any], clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, total: int, say: Callable[[str], Any], clock: Callable[[], float] = time.monotonic,
+                 weights: dict[Cell, float] | None = None) -> None:
         self.total, self.say, self.clock = total, say, clock
+        self.weights = weights or {}
         self.start = clock()
         self.done: set[Cell] = set()
         self.failed: dict[Cell, str] = {}
@@ -42,10 +45,12 @@ class GridProgress:
         return self.total - len(self.done) - len(self.failed) - len(self.running)
 
     def eta_s(self) -> float | None:
-        finished = len(self.done) + len(self.failed)
-        if not finished or finished == self.total:
+        finished = self.done | set(self.failed)
+        if not finished or len(finished) == self.total:
             return None
-        return (self.total - finished) * (self.clock() - self.start) / finished
+        everything = sum(self.weights.values()) + (self.total - len(self.weights))  # unweighted cells count 1
+        behind = sum(self.weights.get(c, 1.0) for c in finished)
+        return max(0.0, everything - behind) * (self.clock() - self.start) / max(behind, 1e-12)
 
     def line(self) -> str:
         eta = self.eta_s()

@@ -9,6 +9,8 @@ def test_compare_smoke_writes_report_and_resumes(tmp_path):
     out = tmp_path / "report"
     res = cli("compare", "--preset", "smoke", "--out", str(out), timeout=600)
     assert res.returncode == 0, res.stderr
+    counts = [line.split()[1:4:2] for line in res.stdout.splitlines() if line.startswith("cells:")]
+    assert counts[-1][0] == "2/2" and all(int(running) <= 2 for _, running in counts), res.stdout  # 2 jobs
     md = (out / "report.md").read_text()
     assert "| ddpg_her |" in md and "| ppo |" in md and "steps to 0.9" in md
     assert (out / "success.png").stat().st_size > 5000

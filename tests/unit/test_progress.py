@@ -1,0 +1,44 @@
+"""The grid's progress line: counts by state, the running cap, and an ETA weighted by the cells' expected cost."""
+
+from __future__ import annotations
+
+from experiments.progress import GridProgress
+
+A, B, C = ("FetchReach", "ddpg_her", 0), ("FetchReach", "mpc_ensemble", 0), ("FetchReach", "ppo", 0)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_counts_and_an_eta_at_the_pace_of_the_finished_cells_weighted_by_their_cost():
+    lines: list[str] = []
+    clock = Clock()
+    progress = GridProgress(3, lines.append, clock, weights={A: 1.0, B: 8.0, C: 1.0})
+    progress.update(running={A, B})
+    assert lines[-1] == "cells: 0/3 done, 2 running, 0 failed, 1 queued"  # nothing finished: no ETA yet
+    clock.t = 30.0
+    progress.update(done=A)
+    assert progress.eta_s() == 9.0 * 30.0  # 9 units of cost left at 30 s per unit
+    assert lines[-1] == "cells: 1/3 done, 1 running, 0 failed, 1 queued; ETA 4 min"
+    clock.t = 270.0
+    progress.update(failed=(B, "RuntimeError: boom"))
+    assert progress.eta_s() == 1.0 * 270.0 / 9.0
+    assert lines[-1] == "cells: 1/3 done, 0 running, 1 failed, 1 queued; ETA 30 s"
+    n = len(lines)
+    progress.update(running=set())  # no change: no new line
+    assert len(lines) == n
+    progress.update(done=C)
+    assert progress.eta_s() is None and lines[-1] == "cells: 2/3 done, 0 running, 1 failed, 0 queued"
+
+
+def test_without_weights_every_cell_counts_the_same():
+    clock = Clock()
+    progress = GridProgress(4, lambda _: None, clock)
+    clock.t = 10.0
+    progress.update(done=A)
+    assert progress.eta_s() == 30.0
