@@ -4,7 +4,8 @@ Each epoch collects `rollouts_per_epoch` rollouts of every env with the planner 
 `random_rollouts` with uniform random actions, to seed the model), then refits the model on all
 transitions so far; the shared loop tests the planner after every epoch. At every env step a
 planner per env optimises an action sequence against the goal-aware cost of world_models.cost and
-the first action is taken (receding horizon). The oracle plans on MuJoCo states, so its collector
+the first action is taken (receding horizon); with iCEM the envs' plans go in lockstep and share each
+model rollout (planners.base.plan_together). The oracle plans on MuJoCo states, so its collector
 records them and hands them over as obs["state"].
 """
 

@@ -28,6 +28,15 @@ def cell_steps(preset: Preset, task: str, agent: str, seed: int) -> int:
     return preset.epochs * cycles * workers * run.train_cfg.n_envs * t.horizon
 
 
+def steps_done(run_dir: Path) -> int:
+    """The env steps a run folder's metrics.csv has reached (0 when there is none yet)."""
+    try:
+        lines = (run_dir / "metrics.csv").read_text().splitlines()
+        return int(float(lines[-1].split(",")[1])) if len(lines) > 1 else 0
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
 def cpu_hours(steps: int, task: str, agent: str) -> float:
     """CPU-hours to train `agent` for `steps` env steps of `task`, at its measured rate."""
     rate = float(RATES.get(agent, RATES["default"]))

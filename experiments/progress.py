@@ -50,7 +50,9 @@ class GridProgress:
             return None
         everything = sum(self.weights.values()) + (self.total - len(self.weights))  # unweighted cells count 1
         behind = sum(self.weights.get(c, 1.0) for c in finished)
-        return max(0.0, everything - behind) * (self.clock() - self.start) / max(behind, 1e-12)
+        if behind <= 0:  # only cells that had nothing left (a resumed grid): no pace yet
+            return None
+        return max(0.0, everything - behind) * (self.clock() - self.start) / behind
 
     def line(self) -> str:
         eta = self.eta_s()

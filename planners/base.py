@@ -71,6 +71,7 @@ PlanSteps = Generator[Tensor, Tensor, np.ndarray]
 """A plan as a generator (ICEM.steps): yields samples (N, H, A), is sent their costs (N,), returns (H, A)."""
 
 
+@torch.no_grad()
 def drive(steps: PlanSteps, cost: TrajectoryCost) -> np.ndarray:
     """Run one planner's steps to the end against `cost`: the plan (H, A)."""
     samples = next(steps)

@@ -236,7 +236,8 @@ class EnsembleModel:
         self.fitted = True
         with torch.no_grad():
             x_raw = x[va] if len(va) else x[tr]
-            pred, _ = self._forward_elites(x_raw.expand(self.n_elites, -1, -1), grad=False)
+            # the float32 path (grad=True, here without a graph), so the figure does not depend on plan_dtype
+            pred, _ = self._forward_elites(x_raw.expand(self.n_elites, -1, -1), grad=True)
             val_mse = float((pred.mean(0) - (y[va] if len(va) else y[tr])).square().mean())
         return FitStats(epochs, train_loss, float(best[self.elite_idx].mean()), val_mse)
 
@@ -264,7 +265,8 @@ class EnsembleModel:
     def _elites(self) -> tuple[list[Tensor], list[Tensor]]:
         """The elites' weights gathered once into contiguous (n, in, out) tensors, with the input
         standardisation folded into the first layer and the delta's de-standardisation into the mean
-        columns of the last: the no-grad forward then maps raw (obs, action) to the delta in obs units."""
+        columns of the last: the no-grad forward then maps raw (obs, action) to the delta in obs units. The
+        layers after the first are cast to cfg.plan_dtype."""
         if self._elite_params is None:
             idx, d = self.elite_idx, self.obs_dim
             ws = [w.detach()[idx].clone() for w in self.net.w]

@@ -460,3 +460,16 @@ def test_icem_plans_of_several_envs_together_equal_their_plans_alone():
         for e, p in enumerate(alone):
             np.testing.assert_array_equal(plans[e], p.plan(lambda seqs, e=e: ((seqs - targets[e]) ** 2).sum((1, 2))))
     assert calls == [[0, 1, 2]] * 2 * cfg.iterations  # one call per iteration, for all envs
+
+
+@pytest.mark.parametrize("name", SAMPLING)
+def test_costs_are_called_without_autograd(name):
+    """Planners run under torch.no_grad, so a cost that calls a network builds no graph."""
+    seen = []
+
+    def cost(seqs):
+        seen.append(torch.is_grad_enabled())
+        return (seqs**2).sum((1, 2))
+
+    make_planner(name, QUADRATIC[name][0], A, 0).plan(cost)
+    assert seen and not any(seen)

@@ -42,3 +42,12 @@ def test_without_weights_every_cell_counts_the_same():
     clock.t = 10.0
     progress.update(done=A)
     assert progress.eta_s() == 30.0
+
+
+def test_cells_with_nothing_left_give_no_pace_until_real_work_finishes():
+    """A resumed grid: a cell that was already finished weighs 0 and does not make the ETA look fast."""
+    clock = Clock()
+    progress = GridProgress(2, lambda _: None, clock, weights={A: 0.0, B: 2.0})
+    clock.t = 1.0
+    progress.update(done=A)
+    assert progress.eta_s() is None
