@@ -40,6 +40,10 @@ from world_models.normalize import Standardizer, carry_over
 
 PROPAGATIONS = ("ts1", "tsinf", "mean")
 PLAN_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+MAX_LOGVAR_INIT, MIN_LOGVAR_INIT = 0.5, -10.0
+"""where the soft bounds of the standardised log-variance start (PETS' values)"""
+VAR_RESET_RATIO = 10.0
+"""a refit of the standardisers that moves a delta's std by more than this factor resets its variance head"""
 _ACT = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
 _ACT_INPLACE = {"silu": lambda x: F.silu(x, inplace=True), "relu": torch.relu_, "tanh": torch.tanh_}
 
@@ -118,8 +122,8 @@ class EnsembleNet(nn.Module):
                                   b=1.0 / math.sqrt(i), generator=generator)
             self.w.append(nn.Parameter(w))
             self.b.append(nn.Parameter(torch.zeros(members, 1, o)))
-        self.max_logvar = nn.Parameter(torch.full((1, 1, out), 0.5))
-        self.min_logvar = nn.Parameter(torch.full((1, 1, out), -10.0))
+        self.max_logvar = nn.Parameter(torch.full((1, 1, out), MAX_LOGVAR_INIT))
+        self.min_logvar = nn.Parameter(torch.full((1, 1, out), MIN_LOGVAR_INIT))
         self.act = _ACT[cfg.activation]
         self.act_ = _ACT_INPLACE[cfg.activation]
         self.out = out
@@ -243,15 +247,27 @@ class EnsembleModel:
 
     def renormalise(self, x: Tensor, y: Tensor) -> None:
         """Refit the standardisers on inputs x (N, X) and deltas y (N, D); a fitted ensemble is carried
-        over to them exactly (normalize.carry_over), its log-variances and their bounds shifted too."""
+        over to them exactly (normalize.carry_over), its log-variances and their bounds shifted too, except
+        for deltas whose std moved more than VAR_RESET_RATIO-fold, whose variance head starts afresh."""
         new_x, new_y = Standardizer.fit(x, self.cfg.min_input_std), Standardizer.fit(y, self.cfg.min_std)
         if self.fitted:
             net = self.net
             shift = carry_over(net.w[0], net.b[0], net.w[-1], net.b[-1], self.x_norm, new_x, self.y_norm, new_y)
+            # A delta whose std moved more than VAR_RESET_RATIO-fold (e.g. constant in the first data, its std
+            # at the min_std floor, and varying later) gets a fresh variance head instead: carried over, its
+            # log-variance would sit 2 log(ratio) (~17 for FetchPush's object rotation) below anything the new
+            # data allow, too far for a refit to climb, and its NLL swamped the loss of every other dim.
+            fresh = shift.abs() > 2.0 * math.log(VAR_RESET_RATIO)
+            shift = torch.where(fresh, 0.0, shift)
+            d = self.obs_dim
             with torch.no_grad():
-                net.b[-1][..., self.obs_dim:] += shift
+                net.b[-1][..., d:] += shift
                 net.max_logvar += shift
                 net.min_logvar += shift
+                net.w[-1][..., d:][..., fresh] = 0.0
+                net.b[-1][..., d:][..., fresh] = 0.0
+                net.max_logvar[..., fresh] = MAX_LOGVAR_INIT
+                net.min_logvar[..., fresh] = MIN_LOGVAR_INIT
         self.x_norm, self.y_norm = new_x, new_y
         self._elite_params = None
 

@@ -16,7 +16,7 @@ from tests.helpers import cli
 from world_models import diagnostics as dg
 from world_models import reward as R
 from world_models.cli import model_check
-from world_models.common import NotFittedError, split_data
+from world_models.common import NotFittedError, split_data, transition_arrays
 from world_models.cost import CLEARANCE, HOVER, CostConfig, make_batched_cost, make_cost, reach_target, standoff
 from world_models.ensemble import EnsembleConfig, EnsembleModel
 from world_models.gp import GPConfig, GPModel, GPRegressor, rbf
@@ -487,6 +487,31 @@ def test_a_refit_of_the_standardisers_keeps_what_the_model_predicts(kind):
     after = model.predict(obs, act) if kind == "ensemble" else (model.step(obs, act),)
     for b, a in zip(before, after):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_a_warm_refit_can_learn_the_noise_of_a_once_constant_delta():
+    """FetchPush's object rotation: constant in the first random episodes (its delta's std at the floor), noisy
+    later. Carried over exactly, that dim's log-variance would sit ~2 log(0.5 / 1e-4) = 17 below anything the
+    new data allow, too far for a refit to climb, and its NLL swamped the loss of the other dims (measured on
+    a FetchPush replay: 24 mm gripper error after the refit). It gets a fresh variance head instead."""
+    toy3 = Task("toy3", "", "toy", "dense", 10, 3, 2, 1, (0, 2), 0.05)
+
+    def data(n: int, seed: int, jumps: float) -> Transitions:
+        d = toy_data(n, seed)
+        rng = np.random.default_rng(seed + 100)
+        extra = rng.uniform(-1, 1, (n, 1))
+        obs = np.concatenate([d.obs, extra], 1)
+        return Transitions(obs, d.action, np.concatenate([d.next_obs, extra + jumps * rng.normal(size=(n, 1))], 1))
+
+    model = EnsembleModel(toy3, EnsembleConfig(members=3, elites=2, hidden=64, layers=2, max_epochs=60), seed=0)
+    model.fit(data(400, 0, jumps=0.0))  # the third delta is exactly 0: its std is min_std
+    later = data(1200, 1, jumps=0.5)
+    model.renormalise(*transition_arrays(later, 3, 1))
+    assert (model.net.max_logvar[..., 2] == 0.5).all()  # the third dim's bounds start where a fresh net's do
+    model.fit(later)
+    test = data(300, 2, jumps=0.5)
+    var = model.predict(t32(test.obs), t32(test.action))[1].mean((0, 1))
+    assert 0.1 < float(var[2]) < 0.6, var  # the jumps' variance, 0.25
 
 
 def test_kstep_errors_split_contact_windows_from_free_motion():
