@@ -91,7 +91,7 @@ def collect_demos(preset: Preset, report_dir: Path) -> None:
 def run_grid(preset: Preset, report_dir: Path, jobs: int, progress: GridProgress) -> None:
     """Train every cell with `jobs` local processes in parallel; a killed grid resumes where it stopped.
     A cell that fails does not stop the others; the failures are raised together at the end."""
-    todo = cells(preset)
+    todo = progress.longest_first(cells(preset))
     if jobs <= 1:
         for c in todo:
             progress.update(running={c})

@@ -40,6 +40,11 @@ class GridProgress:
             self.say(line)
             self.last = line
 
+    def longest_first(self, todo: list[Cell]) -> list[Cell]:
+        """The cells in order of falling weight (stable), so the longest start first and the grid does not end
+        waiting for one long cell started last."""
+        return sorted(todo, key=lambda c: -self.weights.get(c, 1.0))
+
     @property
     def queued(self) -> int:
         return self.total - len(self.done) - len(self.failed) - len(self.running)

@@ -69,7 +69,7 @@ def run_grid_ray(preset: Preset, report_dir: Path, jobs: int, progress: GridProg
     ray = import_ray()
     if address:
         check_address(address)
-    todo = cells(preset)
+    todo = progress.longest_first(cells(preset))
     resources = {c: cell_resources(preset, c, max(jobs, 2)) for c in todo}
     started_here = not ray.is_initialized()
     if started_here:

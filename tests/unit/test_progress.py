@@ -51,3 +51,8 @@ def test_cells_with_nothing_left_give_no_pace_until_real_work_finishes():
     clock.t = 1.0
     progress.update(done=A)
     assert progress.eta_s() is None
+
+
+def test_the_longest_cells_go_first():
+    progress = GridProgress(3, lambda _: None, Clock(), weights={A: 1.0, B: 8.0})
+    assert progress.longest_first([A, B, C]) == [B, A, C]  # C has no weight: 1, after A (stable)
