@@ -1,0 +1,72 @@
+"""Pretrain by imitation, then fine-tune with RL: the dip after the switch and the env steps to 0.9.
+
+    python bench/finetune.py [--task FetchPush] [--demos 100] [--steps 50000] [--seed 0]
+                             [--agents ddpg_her,ddpg_her:critic_warmup=10,sac_her,rlpd] [--out bench/out/finetune]
+
+1. collects `--demos` scripted demos (once, into the output folder's own Minari path);
+2. trains `bc` on them (its final test success is the start the fine-tuned agents are measured against);
+3. for every agent (AGENT or AGENT:field=value,...) trains `--init-from` the bc run for `--steps` env steps
+   (20 test episodes per epoch, 10 cycles per epoch: a test every 1,000 env steps).
+Prints per agent: the bc start, the test success of each epoch, the dip (start minus the lowest test success
+after the switch; the target: <= 0.2) and the env steps to 0.9. The from-scratch figures to compare with are
+the tuned runs of bench/RESULTS.md (issue 9: FetchPush 0.9 at a median of 220k env steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+
+def testbed(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", "testbed.cli", *args], check=True)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--task", default="FetchPush")
+    p.add_argument("--demos", type=int, default=100)
+    p.add_argument("--steps", type=int, default=50_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--agents", default="ddpg_her,ddpg_her:critic_warmup=10,sac_her,rlpd")
+    p.add_argument("--out", type=Path, default=Path("bench/out/finetune"))
+    args = p.parse_args()
+    out = args.out.resolve()
+    os.environ["MINARI_DATASETS_PATH"] = str(out / "minari")
+    dataset = f"bench/{args.task.lower()}-scripted{args.demos}-v0"
+
+    from demos.dataset import local_ids
+    from testbed import runs
+
+    if dataset not in local_ids():
+        testbed("demos", "collect", "--task", args.task, "--episodes", str(args.demos), "--id", dataset)
+    bc_dir = out / f"bc_{args.task}_s{args.seed}"
+    if not (bc_dir / "checkpoint.pt").exists():
+        testbed("train", "--task", args.task, "--agent", "bc", "--demos", dataset, "--seed", str(args.seed),
+                "--epochs", "10", "--out", str(bc_dir), "n_test=20")
+    start = runs.read_metrics(bc_dir)[-1]["test_success_rate"]
+    print(f"bc on {args.demos} demos: final test success {start:.2f} (the start)", flush=True)
+    for spec in args.agents.split(","):
+        agent, _, extra = spec.partition(":")
+        name = spec.replace(":", "_").replace("=", "").replace(",", "_")
+        run_dir = out / f"{name}_{args.task}_s{args.seed}"
+        given = [o for o in extra.split(",") if o]
+        demos = ["--demos", dataset] if agent in ("rlpd", "her_bc", "ddpgfd") else []
+        if not (run_dir / "metrics.csv").exists():
+            testbed("train", "--task", args.task, "--agent", agent, *demos, "--init-from", str(bc_dir),
+                    "--seed", str(args.seed), "--steps", str(args.steps), "--out", str(run_dir),
+                    "n_test=20", "n_cycles=10", *given)
+        rows = runs.read_metrics(run_dir)
+        curve = [r["test_success_rate"] for r in rows]
+        first = next((int(r["env_steps"]) for r in rows if r["test_success_rate"] >= 0.9), None)
+        print(f"{spec}: " + " ".join(f"{c:.2f}" for c in curve), flush=True)
+        reached = str(first) if first is not None else f"not by {rows[-1]['env_steps']:.0f}"
+        print(f"  dip {start - min(curve):+.2f} below the bc start; env steps to 0.9: {reached}; "
+              f"wall {rows[-1]['wall_s']:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
