@@ -67,6 +67,9 @@ class MPCValueConfig(OffPolicyConfig):
     """the planning reward: none, dense or reach (world_models.cost.CostConfig)"""
     value_weight: float = 1.0
     """weight of the critic's value at the horizon (0: plain MPC on the shaped reward)"""
+    value_ramp: int = 0
+    """env steps over which that weight rises linearly from 0 to value_weight (0: full weight from the start):
+    an untrained critic steers plans away from the object (bench/RESULTS.md, issue 11)"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -76,8 +79,8 @@ class MPCValueConfig(OffPolicyConfig):
             raise ValueError(f"model must be ensemble or mlp, got {self.model!r}")
         require_positive(self, "refit_every", "horizon", "population", "iterations", "elites", "proposals")
         CostConfig(self.particles, self.shaping)
-        if not self.proposal_noise >= 0 or not self.value_weight >= 0:
-            raise ValueError("proposal_noise and value_weight must be >= 0")
+        if not self.proposal_noise >= 0 or not self.value_weight >= 0 or self.value_ramp < 0:
+            raise ValueError("proposal_noise, value_weight and value_ramp must be >= 0")
         if self.workers != 1:
             raise ValueError("mpc_value plans for one replay: workers must be 1")
 
@@ -116,13 +119,20 @@ class MPCValueAgent(OffPolicyAgent):
             planner.propose(seqs)
         cost = make_batched_cost(self.model, self.task, obs["observation"], obs["desired_goal"], self.cfg.particles,
                                  self.cfg.shaping, self.gen, gamma=self.gamma,
-                                 terminal=lambda s, g: self.cfg.value_weight * self.value(s, g))
+                                 terminal=lambda s, g: self.value_scale(b) * self.value(s, g))
         actions = plan_together([p.steps() for p in self.planners], cost)[:, 0]
         if explore:
             actions = np.clip(actions + self.cfg.noise_eps * self.rng.standard_normal(actions.shape), -1.0, 1.0)
             take = self.rng.random((b, 1)) < self.cfg.random_eps
             actions = np.where(take, self.rng.uniform(-1.0, 1.0, actions.shape), actions)
         return actions.astype(np.float32)
+
+    def value_scale(self, n_envs: int) -> float:
+        """The critic's weight now: value_weight, ramped up over the first value_ramp env steps of training."""
+        if not self.cfg.value_ramp:
+            return self.cfg.value_weight
+        steps = self.cycles * n_envs * self.task.horizon
+        return self.cfg.value_weight * min(1.0, steps / self.cfg.value_ramp)
 
     def seed_of(self, env: int) -> int:
         return int(self.rng.integers(2**31)) + env

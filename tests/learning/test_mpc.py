@@ -3,7 +3,7 @@
 import pytest
 
 from testbed.errors import UserError
-from testbed.train import resolve, train
+from testbed.train import make_agent, resolve, train
 from testbed.types import Budget
 
 
@@ -66,3 +66,16 @@ def test_mpc_value_refuses_what_it_cannot_plan_with(tmp_path):
                         (["workers=2"], "workers must be 1"), (["proposals=0"], "proposals")):
         with pytest.raises((UserError, ValueError), match=needle):
             resolve("FetchReach", "mpc_value", 0, bad, Budget(epochs=1), tmp_path / "r")
+
+
+def test_mpc_value_ramps_the_critic_in(tmp_path):
+    """value_ramp: the critic's weight rises from 0 to value_weight over the first env steps of training."""
+    run = resolve("FetchReach", "mpc_value", 0, ["value_ramp=1000", "value_weight=2"], Budget(epochs=1), tmp_path / "r")
+    agent = make_agent(run)
+    scales = []
+    for cycles in (0, 5, 20):  # 2 envs x 50 steps per cycle: 0, 500, 2,000 env steps
+        agent.cycles = cycles
+        scales.append(agent.value_scale(2))
+    assert scales == [0.0, 1.0, 2.0]
+    with pytest.raises((UserError, ValueError), match="value_ramp"):
+        resolve("FetchReach", "mpc_value", 0, ["value_ramp=-1"], Budget(epochs=1), tmp_path / "s")
