@@ -8,6 +8,7 @@ from typing import Any
 
 from experiments.grid import _overrides, cells
 from experiments.presets import Preset
+from testbed import runs
 from testbed.tasks import TASKS
 from testbed.train import resolve
 
@@ -29,12 +30,13 @@ def cell_steps(preset: Preset, task: str, agent: str, seed: int) -> int:
 
 
 def steps_done(run_dir: Path) -> int:
-    """The env steps a run folder's metrics.csv has reached (0 when there is none yet)."""
+    """The env steps a run folder's metrics.csv has reached (0 when there is none yet, or it cannot be read:
+    the figure only weights the ETA)."""
     try:
-        lines = (run_dir / "metrics.csv").read_text().splitlines()
-        return int(float(lines[-1].split(",")[1])) if len(lines) > 1 else 0
-    except (OSError, ValueError, IndexError):
+        rows = runs.read_metrics(run_dir)
+    except (OSError, ValueError):
         return 0
+    return int(rows[-1].get("env_steps", 0)) if rows else 0
 
 
 def cpu_hours(steps: int, task: str, agent: str) -> float:

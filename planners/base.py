@@ -91,9 +91,10 @@ def plan_together(steps: list[PlanSteps], cost: Callable[[Tensor, Tensor], Tenso
     pending = {e: next(s) for e, s in enumerate(steps)}
     while pending:
         order = list(pending)
+        sizes = [len(pending[e]) for e in order]
         samples = torch.cat([pending[e] for e in order])
-        env = torch.repeat_interleave(torch.tensor(order), torch.tensor([len(pending[e]) for e in order]))
-        costs = evaluate(lambda x, env=env: cost(x, env), samples).split([len(pending[e]) for e in order])
+        env = torch.repeat_interleave(torch.tensor(order), torch.tensor(sizes))
+        costs = evaluate(lambda x, env=env: cost(x, env), samples).split(sizes)
         for e, c in zip(order, costs):
             try:
                 pending[e] = steps[e].send(c)
