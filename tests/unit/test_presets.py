@@ -26,3 +26,9 @@ def test_agent_overrides_apply_to_their_agents_only():
     other = next(a for a in preset.agents if a not in preset.agent_overrides)
     assert set(preset.agent_overrides[agent]) <= set(_overrides(preset, 2, preset.tasks[0], agent))
     assert not set(preset.agent_overrides[agent]) & set(_overrides(preset, 2, preset.tasks[0], other))
+
+
+@pytest.mark.parametrize("name", ["families", "families-manipulation", "thesis"])
+def test_the_mission_presets_have_three_seeds(name):
+    """The presets that answer the mission's questions report statistics over seeds: at least 3 each."""
+    assert len(PRESETS[name].seeds) >= 3
