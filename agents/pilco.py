@@ -42,7 +42,8 @@ from testbed.config import require_positive
 from testbed.registry import AgentSpec
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
-from world_models.gp import GPConfig, GPRegressor
+from world_models.common import require_choice
+from world_models.gp import SUBSETS, GPConfig, GPRegressor
 
 
 @dataclass(frozen=True)
@@ -66,7 +67,9 @@ class PilcoConfig:
     gp_iters: int = 100
     """L-BFGS iterations of the GP marginal-likelihood fit"""
     gp_max_points: int = 400
-    """training points of the GP at most; beyond it a random subset (moment matching costs N^2 per step)"""
+    """training points of the GP at most; beyond it a subset (moment matching costs N^2 per step)"""
+    gp_subset: str = "random"
+    """which gp_max_points points the GP keeps when there are more: random, or recent (the latest trials')"""
     gp_inducing: int = 0
     """inducing points of a sparse FITC GP; 0 = exact GP on up to gp_max_points points"""
     cost_width: float = 0.0
@@ -77,6 +80,7 @@ class PilcoConfig:
 
     def __post_init__(self) -> None:
         require_positive(self, "n_basis", "random_trials", "policy_iters", "gp_iters", "gp_max_points")
+        require_choice(self, "gp_subset", SUBSETS)
         if self.policy_optimizer not in ("lbfgs", "adam"):
             raise ValueError(f"policy_optimizer must be lbfgs or adam, not {self.policy_optimizer!r}")
         if self.plan_horizon < 0 or self.gp_inducing < 0 or self.cost_width < 0 or self.init_std < 0:
@@ -195,8 +199,8 @@ class PilcoAgent:
 
     def _fit(self) -> tuple[GPParams, dict[str, float]]:
         cfg = self.cfg
-        gp = GPRegressor(GPConfig(inducing=cfg.gp_inducing, max_points=cfg.gp_max_points, iters=cfg.gp_iters,
-                                  val_fraction=0.1), seed=self.seed + self.epoch)
+        gp = GPRegressor(GPConfig(inducing=cfg.gp_inducing, max_points=cfg.gp_max_points, subset=cfg.gp_subset,
+                                  iters=cfg.gp_iters, val_fraction=0.1), seed=self.seed + self.epoch)
         stats = gp.fit_xy(*self._dataset())
         params = GPParams(gp.X, gp.beta, gp.iK, gp.lengthscales, gp.signal_var, gp.y_mean)
         return prepare(params), {"gp_nll": stats.train_loss, "gp_val_mse": stats.val_mse,

@@ -31,6 +31,7 @@ from world_models.common import achieved_of, model_inputs, require_choice, requi
 
 OPTIMIZERS = ("lbfgs", "adam")
 STEP_MODES = ("mean", "sample")
+SUBSETS = ("random", "recent")
 _LOG2PI = math.log(2.0 * math.pi)
 
 
@@ -43,7 +44,10 @@ class GPConfig:
     optimize_inducing: bool = True
     """FITC: optimise the inducing inputs with the hyper-parameters (else keep the drawn data points)"""
     max_points: int = 500
-    """training points used at most (a random subset beyond; the exact GP costs N^3 per iteration)"""
+    """training points used at most (a subset beyond, see `subset`; the exact GP costs N^3 per iteration)"""
+    subset: str = "random"
+    """which max_points points are kept when there are more: random, or recent (the last rows: data given
+    in the order of collection keep the latest trials, where the current controller's states lie)"""
     optimizer: str = "lbfgs"
     """marginal-likelihood optimiser: lbfgs (strong Wolfe line search) or adam"""
     iters: int = 100
@@ -71,6 +75,7 @@ class GPConfig:
             raise ValueError(f"inducing must be >= 0 (0 = exact GP), not {self.inducing}")
         require_choice(self, "optimizer", OPTIMIZERS)
         require_choice(self, "step_mode", STEP_MODES)
+        require_choice(self, "subset", SUBSETS)
         require_fraction(self, "val_fraction")
         if self.lr <= 0 or not 0 < self.noise_floor < self.init_noise:
             raise ValueError("lr must be > 0 and 0 < noise_floor < init_noise")
@@ -188,7 +193,8 @@ class GPRegressor:
         if not (torch.isfinite(x).all() and torch.isfinite(y).all()):
             raise ValueError("GP data contain NaN or inf")
         if len(x) > cfg.max_points:
-            keep = torch.as_tensor(self.rng.choice(len(x), cfg.max_points, replace=False))
+            keep = (torch.as_tensor(self.rng.choice(len(x), cfg.max_points, replace=False)) if cfg.subset == "random"
+                    else torch.arange(len(x) - cfg.max_points, len(x)))
             x, y = x[keep], y[keep]
         tr, va = split(len(x), cfg.val_fraction, self.rng)
         x_mu, x_sd = x[tr].mean(0), x[tr].std(0, unbiased=False).clamp_min(1e-9)

@@ -193,6 +193,21 @@ def test_gp_exposes_what_moment_matching_needs(inducing):
         torch.testing.assert_close(gp.chol @ gp.chol.transpose(1, 2), kxx)
 
 
+@pytest.mark.parametrize("subset", ["random", "recent"])
+def test_gp_subset_keeps_the_points_it_names(subset):
+    """Beyond max_points the GP keeps a random subset, or the last rows (the latest trials)."""
+    x, y = _sin_data(100, 0)
+    gp = GPRegressor(GPConfig(max_points=30, subset=subset, iters=5, val_fraction=0.0), seed=0)
+    gp.fit_xy(x, y)
+    kept = {float(v) for v in gp.X[:, 0]}
+    if subset == "recent":
+        assert kept == {float(v) for v in x[-30:, 0]}
+    else:
+        assert len(kept) == 30 and kept != {float(v) for v in x[-30:, 0]}
+    with pytest.raises(ValueError, match="subset"):
+        GPConfig(subset="latest")
+
+
 def test_gp_model_steps_a_dynamical_system_from_dims():
     model = GPModel((2, 1), GPConfig(iters=50), seed=0)
     model.fit(toy_data(200, 6, noise=0.001))
