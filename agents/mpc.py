@@ -26,7 +26,7 @@ from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
-from world_models.common import episode_transitions
+from world_models.common import episode_transitions, part_errors
 from world_models.cost import CostConfig, make_batched_cost, make_cost
 from world_models.registry import get_model
 
@@ -203,7 +203,7 @@ class MPCAgent:
         stats = self.model.fit(self._transitions())
         self.fitted = True
         out = {"model_train_loss": stats.train_loss, "model_val_loss": stats.val_loss,
-               "model_val_mse": stats.val_mse, "model_epochs": float(stats.epochs)}
+               "model_val_mse": stats.val_mse, "model_epochs": float(stats.epochs), **part_errors(self.task, stats)}
         if self.cfg.planner == CASADI:  # the NLP holds the model's weights: rebuild it at the next episode
             out["casadi_failures"] = float(sum(p.failures for p in self.planners))
             self.planners = []

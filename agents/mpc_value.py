@@ -30,7 +30,7 @@ from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Obs
-from world_models.common import episode_transitions
+from world_models.common import episode_transitions, part_errors
 from world_models.cost import CostConfig, make_batched_cost
 
 RULES = ("ddpg", "td3")
@@ -175,7 +175,8 @@ class MPCValueAgent(OffPolicyAgent):
             return
         stats = self.model.fit(self.transitions())
         self.fitted = True
-        for k, v in (("model_val_mse", stats.val_mse), ("model_epochs", float(stats.epochs))):
+        for k, v in (("model_val_mse", stats.val_mse), ("model_epochs", float(stats.epochs)),
+                     *part_errors(self.task, stats).items()):
             sums[k] = sums.get(k, 0.0) + v
             counts[k] = counts.get(k, 0) + 1
 

@@ -28,12 +28,14 @@ class Transitions(NamedTuple):
 @dataclass(frozen=True)
 class FitStats:
     """What one fit reports: epochs run (early stopping may end it sooner), final train loss,
-    best held-out validation loss, and the held-out one-step MSE in observation units."""
+    best held-out validation loss, and the held-out one-step MSE in observation units: over all dims,
+    and per observation dim (D,) where the model reports it (else empty)."""
 
     epochs: int
     train_loss: float
     val_loss: float
     val_mse: float
+    val_mse_dims: tuple[float, ...] = ()
 
 
 class WorldModel(Protocol):

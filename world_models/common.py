@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from testbed.protocols import Transitions
+from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
 
 
@@ -104,6 +104,19 @@ def achieved_of(task: Task | None, obs: Tensor) -> Tensor:
         raise ValueError("this model was built from dims, not a task: it has no achieved goal")
     lo, hi = task.achieved_slice
     return obs[..., lo:hi]
+
+
+def part_errors(task: Task, stats: FitStats) -> dict[str, float]:
+    """The held-out one-step MSE of the parts the planning cost reads, beside the all-dims figure (which
+    can hide a part the model gets wrong): model_val_mse_goal over the achieved goal's dims, and on tasks
+    with an object model_val_mse_gripper over the gripper's. Empty where the model has no per-dim figures."""
+    dims = np.asarray(stats.val_mse_dims)
+    if dims.size != task.obs_dim:
+        return {}
+    out = {"model_val_mse_goal": float(dims[slice(*task.achieved_slice)].mean())}
+    if task.gripper_slice is not None:
+        out["model_val_mse_gripper"] = float(dims[slice(*task.gripper_slice)].mean())
+    return out
 
 
 def require_gripper(task: Task | None) -> None:

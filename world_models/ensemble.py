@@ -242,8 +242,9 @@ class EnsembleModel:
             x_raw = x[va] if len(va) else x[tr]
             # the float32 path (grad=True, here without a graph), so the figure does not depend on plan_dtype
             pred, _ = self._forward_elites(x_raw.expand(self.n_elites, -1, -1), grad=True)
-            val_mse = float((pred.mean(0) - (y[va] if len(va) else y[tr])).square().mean())
-        return FitStats(epochs, train_loss, float(best[self.elite_idx].mean()), val_mse)
+            dims = (pred.mean(0) - (y[va] if len(va) else y[tr])).square().mean(0)  # (D,)
+        return FitStats(epochs, train_loss, float(best[self.elite_idx].mean()), float(dims.mean()),
+                        tuple(dims.tolist()))
 
     def renormalise(self, x: Tensor, y: Tensor) -> None:
         """Refit the standardisers on inputs x (N, X) and deltas y (N, D); a fitted ensemble is carried

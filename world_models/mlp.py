@@ -148,8 +148,8 @@ class MLPModel:
         self.fitted = True
         with torch.no_grad():
             pred = self.y_norm.inverse(self.net(x_va))
-            val_mse = float((pred - (y[va] if len(va) else y[tr])).square().mean())
-        return FitStats(epochs, train_loss, best, val_mse)
+            dims = (pred - (y[va] if len(va) else y[tr])).square().mean(0)  # (D,)
+        return FitStats(epochs, train_loss, best, float(dims.mean()), tuple(dims.tolist()))
 
     def renormalise(self, x: Tensor, y: Tensor) -> None:
         """Refit the standardisers on inputs x (N, D+A) and deltas y (N, D); a fitted net is carried over

@@ -17,6 +17,7 @@ def test_mpc_ensemble_reaches_0_8_on_fetch_reach_within_1000_steps(tmp_path):
     assert rows[-1]["env_steps"] <= 1000
     assert max(r["test_success_rate"] for r in rows) >= 0.8, rows
     assert rows[-1]["model_val_mse"] < 1e-3  # the gripper's motion is nearly linear in the action
+    assert rows[-1]["model_val_mse_goal"] < 1e-3  # FetchReach's achieved goal is the gripper
 
 
 def test_mpc_mlp_with_the_casadi_planner_reaches_fetch_reach_goals(tmp_path):

@@ -10,13 +10,13 @@ import torch
 
 from testbed.collect import Collector
 from testbed.errors import UserError
-from testbed.protocols import Transitions
+from testbed.protocols import FitStats, Transitions
 from testbed.tasks import TASKS, Task
 from tests.helpers import cli
 from world_models import diagnostics as dg
 from world_models import reward as R
 from world_models.cli import model_check
-from world_models.common import NotFittedError, split_data, transition_arrays
+from world_models.common import NotFittedError, part_errors, split_data, transition_arrays
 from world_models.cost import CLEARANCE, HOVER, CostConfig, make_batched_cost, make_cost, reach_target, standoff
 from world_models.ensemble import EnsembleConfig, EnsembleModel
 from world_models.gp import GPConfig, GPModel, GPRegressor, rbf
@@ -101,6 +101,20 @@ def test_ensemble_fits_and_is_more_uncertain_off_the_data():
     assert grad_mean.requires_grad and not fast_mean.requires_grad
     torch.testing.assert_close(fast_mean, grad_mean.detach(), atol=1e-6, rtol=1e-4)
     torch.testing.assert_close(fast_var, grad_var.detach(), atol=1e-9, rtol=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["ensemble", "mlp"])
+def test_fits_report_the_held_out_error_per_dim_and_per_part(kind):
+    """val_mse_dims (D,) averages to val_mse; part_errors reads the goal's and the gripper's dims."""
+    model = (EnsembleModel(TOY, EnsembleConfig(max_epochs=3), seed=0) if kind == "ensemble"
+             else MLPModel(TOY, MLPConfig(max_epochs=3), seed=0))
+    stats = model.fit(toy_data(300, 0))
+    assert len(stats.val_mse_dims) == 2 and np.isclose(np.mean(stats.val_mse_dims), stats.val_mse)
+    dims = tuple(float(i) for i in range(25))
+    push = part_errors(TASKS["FetchPush"], FitStats(1, 0.0, 0.0, 12.0, dims))
+    assert push == {"model_val_mse_goal": 4.0, "model_val_mse_gripper": 1.0}  # object xyz 3:6, gripper 0:3
+    assert part_errors(TASKS["FetchReach"], FitStats(1, 0.0, 0.0, 0.0, dims[:10])) == {"model_val_mse_goal": 1.0}
+    assert part_errors(TASKS["FetchReach"], FitStats(1, 0.0, 0.0, 0.0)) == {}
 
 
 def test_ensemble_bfloat16_planning_path_stays_close_to_float32():
