@@ -99,11 +99,13 @@ class EpisodeReplay:
 
     def sample(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator) -> Batch:
         """n transitions, a fraction relabelled by `her`, rewards from one call of reward_fn."""
+        return self.gather(*self.draw(n, rng), her, reward_fn, rng)
+
+    def draw(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """n (episode slot, step) pairs to sample: slots by `episodes`, steps uniform. -> ep (n,), t (n,)"""
         if self.size == 0:
             raise RuntimeError("sample() on an empty replay buffer")
-        ep = self.episodes(n, rng)
-        t = rng.integers(0, self.horizon, size=n)
-        return self.gather(ep, t, her, reward_fn, rng)
+        return self.episodes(n, rng), rng.integers(0, self.horizon, size=n)
 
     ENERGY_FLOOR = 0.01
     """added to every episode's energy, so episodes in which the object never moved are still drawn"""
@@ -119,10 +121,7 @@ class EpisodeReplay:
                       gamma: float) -> tuple[Batch, np.ndarray]:
         """As `sample`, with reward the `steps`-step return towards each (relabelled) goal and next_obs the
         observation to bootstrap from. -> (batch, its bootstrap discount (n,))."""
-        if self.size == 0:
-            raise RuntimeError("sample() on an empty replay buffer")
-        ep = self.episodes(n, rng)
-        t = rng.integers(0, self.horizon, size=n)
+        ep, t = self.draw(n, rng)
         b = self.gather(ep, t, her, reward_fn, rng)
         ret, boot_obs, discount = self.n_step(ep, t, b.goal, steps, gamma, reward_fn)
         return b._replace(reward=ret, next_obs=boot_obs), discount
@@ -226,21 +225,23 @@ class WorkerReplays:
 
     def sample(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator) -> Batch:
         """n transitions, n / workers from every worker's replay (n must divide evenly)."""
-        per, rest = divmod(n, len(self.parts))
-        if rest:
-            raise ValueError(f"a batch of {n} does not split evenly over {len(self.parts)} workers")
+        per = self._per_worker(n)
         batches = [p.sample(per, her, reward_fn, rng) for p in self.parts]
         return Batch(*(np.concatenate(cols) for cols in zip(*batches)))
 
     def sample_n_step(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator, steps: int,
                       gamma: float) -> tuple[Batch, np.ndarray]:
         """EpisodeReplay.sample_n_step, n / workers from every worker's replay."""
-        per, rest = divmod(n, len(self.parts))
-        if rest:
-            raise ValueError(f"a batch of {n} does not split evenly over {len(self.parts)} workers")
+        per = self._per_worker(n)
         parts = [p.sample_n_step(per, her, reward_fn, rng, steps, gamma) for p in self.parts]
         batch = Batch(*(np.concatenate(cols) for cols in zip(*(b for b, _ in parts))))
         return batch, np.concatenate([d for _, d in parts])
+
+    def _per_worker(self, n: int) -> int:
+        per, rest = divmod(n, len(self.parts))
+        if rest:
+            raise ValueError(f"a batch of {n} does not split evenly over {len(self.parts)} workers")
+        return per
 
     def all_episodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(obs, achieved, desired, actions) of every held episode, workers in turn."""
