@@ -74,6 +74,10 @@ class EnsembleConfig:
     """transitions per member per gradient step"""
     max_epochs: int = 200
     """upper bound on passes over the training split per fit"""
+    max_updates: int = 0
+    """if > 0, a fit also stops after the whole epochs that hold this many gradient steps (at least one
+    epoch): on a growing replay, warm-started refits then cost the same however much data there is;
+    0 = epochs only"""
     patience: int = 10
     """stop after this many epochs in which no member improved its validation MSE by 1%"""
     val_fraction: float = 0.1
@@ -100,6 +104,8 @@ class EnsembleConfig:
         require_choice(self, "propagation", PROPAGATIONS)
         require_choice(self, "plan_dtype", list(PLAN_DTYPES))
         require_fraction(self, "val_fraction")
+        if self.max_updates < 0:
+            raise ValueError(f"max_updates must be >= 0 (0 = no cap), not {self.max_updates}")
         if self.lr <= 0 or self.min_std <= 0 or self.min_input_std <= 0 or self.weight_decay < 0 \
                 or self.logvar_penalty < 0:
             raise ValueError("lr, min_std and min_input_std must be > 0; weight_decay and logvar_penalty >= 0")
@@ -204,7 +210,7 @@ class EnsembleModel:
         best = torch.full((e,), float("inf"))
         best_state = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
         bad, epochs, train_loss = 0, 0, 0.0
-        for epochs in range(1, cfg.max_epochs + 1):  # noqa: B007 - the count is reported
+        for epochs in range(1, self._epoch_budget(n_tr) + 1):  # noqa: B007 - the count is reported
             order = torch.argsort(torch.rand(e, n_tr, generator=self.generator), dim=1)
             rows = torch.gather(members_idx, 1, order)  # (E, n_tr): each member's own shuffled resample
             total, count = 0.0, 0
@@ -245,6 +251,14 @@ class EnsembleModel:
             dims = (pred.mean(0) - (y[va] if len(va) else y[tr])).square().mean(0)  # (D,)
         return FitStats(epochs, train_loss, float(best[self.elite_idx].mean()), float(dims.mean()),
                         tuple(dims.tolist()))
+
+    def _epoch_budget(self, n_train: int) -> int:
+        """Epochs a fit may run on n_train transitions: max_epochs, fewer where max_updates caps them."""
+        cfg = self.cfg
+        if not cfg.max_updates:
+            return cfg.max_epochs
+        per_epoch = math.ceil(n_train / cfg.batch_size)
+        return max(1, min(cfg.max_epochs, math.ceil(cfg.max_updates / per_epoch)))
 
     def renormalise(self, x: Tensor, y: Tensor) -> None:
         """Refit the standardisers on inputs x (N, X) and deltas y (N, D); a fitted ensemble is carried

@@ -117,6 +117,17 @@ def test_fits_report_the_held_out_error_per_dim_and_per_part(kind):
     assert part_errors(TASKS["FetchReach"], FitStats(1, 0.0, 0.0, 0.0)) == {}
 
 
+def test_ensemble_max_updates_caps_a_fit_in_whole_epochs():
+    """900 training rows at batch 256 are 4 steps an epoch: 10 updates allow 3 epochs; 0 leaves max_epochs."""
+    data = toy_data(1000, 4, noise=0.01)
+    cfg = EnsembleConfig(members=2, elites=1, hidden=16, layers=1, max_epochs=40, patience=1000, val_fraction=0.1)
+    assert EnsembleModel(TOY, dataclasses.replace(cfg, max_updates=10), seed=0).fit(data).epochs == 3
+    assert EnsembleModel(TOY, dataclasses.replace(cfg, max_updates=1), seed=0).fit(data).epochs == 1
+    assert EnsembleModel(TOY, cfg, seed=0).fit(data).epochs == 40
+    with pytest.raises(ValueError, match="max_updates"):
+        EnsembleConfig(max_updates=-1)
+
+
 def test_ensemble_bfloat16_planning_path_stays_close_to_float32():
     model = _toy_ensemble("mean")
     test = toy_data(200, 6)
