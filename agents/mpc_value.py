@@ -8,12 +8,15 @@ value Q(s_H, pi(s_H), g) at the end (world_models.cost.make_batched_cost with a 
 envs share each model rollout, planners.base.plan_together), and every plan also
 scores `proposals` sequences of the actor rolled out in the model (one clean, the rest with noise). While
 exploring, the planned action gets the actor's exploration (Gaussian noise_eps, random_eps uniform
-actions). Before the first fit the actor acts, as in ddpg_her.
+actions). Before the first fit the actor acts, as in ddpg_her. The test episodes act with the plans, or
+with the actor alone (`test_policy=actor`: the plans then only collect the data it learns from); a few
+episodes per epoch test the other one too (`side_test`), so every run shows both.
 Shapes: D observation, G goal, A action, H planning horizon, M proposals.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,16 +28,19 @@ from agents.mpc import model_from_settings
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from planners.base import plan_together
 from planners.icem import ICEM, ICEMConfig
+from testbed.collect import Collector
 from testbed.config import require_positive
 from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
-from testbed.types import Obs
+from testbed.types import Budget, EpochStats, Obs
 from world_models.common import episode_transitions, part_errors
 from world_models.cost import CostConfig, make_batched_cost
 
 RULES = ("ddpg", "td3")
 """critics with a deterministic actor, whose value at the horizon is Q(s, pi(s))"""
+TEST_POLICIES = ("plan", "actor")
+"""what the deterministic policy acts with: the value-scored plans, or the HER actor alone"""
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,13 @@ class MPCValueConfig(OffPolicyConfig):
     value_ramp: int = 0
     """env steps over which that weight rises linearly from 0 to value_weight (0: full weight from the start):
     an untrained critic steers plans away from the object (bench/RESULTS.md, issue 11)"""
+    test_policy: str = "plan"
+    """what the deterministic policy (test episodes, `testbed eval`, `demos collect --expert`) acts with:
+    plan (MPC on the model, scored by the critic) or actor (the HER actor alone, as ddpg_her tests; the
+    plans still collect the training data)"""
+    side_test: int = 10
+    """episodes per epoch that test the policy test_policy does not name, on reset seeds of their own (the
+    main test's episodes stay the same), logged as test_success_actor or test_success_plan; 0 = none"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -83,6 +96,10 @@ class MPCValueConfig(OffPolicyConfig):
             raise ValueError("proposal_noise, value_weight and value_ramp must be >= 0")
         if self.workers != 1:
             raise ValueError("mpc_value plans for one replay: workers must be 1")
+        if self.test_policy not in TEST_POLICIES:
+            raise ValueError(f"test_policy must be one of {', '.join(TEST_POLICIES)}, got {self.test_policy!r}")
+        if self.side_test < 0:
+            raise ValueError(f"side_test must be >= 0, got {self.side_test}")
 
 
 class MPCValueAgent(OffPolicyAgent):
@@ -101,13 +118,19 @@ class MPCValueAgent(OffPolicyAgent):
         self.fitted = False
         self.cycles = 0
         self._t = 0  # steps into the current rollout: planners restart with every episode
+        self.seed = seed
 
     # acting -----------------------------------------------------------------------------------
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
+        """Planned actions (with exploration while exploring); the actor's before the first fit, and in
+        deterministic episodes when test_policy is actor."""
+        return self.act_with(obs, explore, plan=explore or self.cfg.test_policy == "plan")
+
+    def act_with(self, obs: Obs, explore: bool, plan: bool) -> np.ndarray:
         b = obs["desired_goal"].shape[0]
         episode_start = self._t % self.task.horizon == 0
         self._t += 1
-        if not self.fitted:
+        if not self.fitted or not plan:
             return super().act(obs, explore=explore)
         if len(self.planners) != b:
             self.planners = [ICEM(self.planner_cfg, self.task.act_dim, self.seed_of(i)) for i in range(b)]
@@ -168,6 +191,27 @@ class MPCValueAgent(OffPolicyAgent):
         return torch.stack(seq, dim=1).view(b, m, h, -1)
 
     # learning ---------------------------------------------------------------------------------
+    def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
+        """The actor-critic's epochs; after each, once the model is fitted, side_test episodes of the other
+        policy than test_policy."""
+        for stats in super().learn(collector, budget):
+            if self.cfg.side_test and self.fitted:
+                plan = self.cfg.test_policy == "actor"
+                stats.losses["test_success_plan" if plan else "test_success_actor"] = self.side_success(
+                    collector, plan)
+            yield stats
+
+    def side_success(self, collector: Collector, plan: bool) -> float:
+        """Success at the final step of side_test deterministic episodes acting with the plans or the actor,
+        reset from seeds of their own per epoch (the collector's test stream is not drawn from)."""
+        rng = np.random.default_rng([self.seed, 3, self.epoch])
+        success: list[float] = []
+        while len(success) < self.cfg.side_test:
+            seeds = rng.integers(0, 2**31 - 1, size=collector.n_envs)
+            ep = collector.rollout(lambda o: self.act_with(o, False, plan), stream="test", seeds=seeds)
+            success.extend(ep.success[:, -1].tolist())
+        return float(np.mean(success[:self.cfg.side_test]))
+
     def after_cycle(self, sums: dict[str, float], counts: dict[str, int]) -> None:
         """Refit the model on the whole replay every refit_every cycles (and at the first cycle)."""
         self.cycles += 1

@@ -1,10 +1,14 @@
 """Model-based agents: real training runs on FetchReach with small budgets."""
 
+import numpy as np
 import pytest
 
+from agents.offpolicy import OffPolicyAgent
+from testbed.collect import Collector
 from testbed.errors import UserError
 from testbed.train import make_agent, resolve, train
 from testbed.types import Budget
+from world_models.common import NotFittedError
 
 
 def _train(agent: str, tmp_path, steps: int, *overrides: str) -> list[dict]:
@@ -60,11 +64,27 @@ def test_mpc_value_reaches_fetch_reach_goals_within_2000_steps(tmp_path):
     assert max(r["test_success_rate"] for r in rows) >= 0.8, rows
     fits = [r["model_val_mse"] for r in rows if "model_val_mse" in r]  # epochs with a refit (every 25 cycles)
     assert fits and fits[-1] < 1e-3 and rows[-1]["env_steps"] <= 2000
+    assert 0.0 <= rows[-1]["test_success_actor"] <= 1.0  # side_test: the actor alone, beside the plans
+
+
+def test_mpc_value_tests_with_the_actor_alone_when_asked(tmp_path):
+    """test_policy=actor: deterministic actions are the actor's even once the model counts as fitted
+    (an unfitted model would raise if it were planned on); exploring still plans."""
+    run = resolve("FetchReach", "mpc_value", 0, ["test_policy=actor"], Budget(epochs=1), tmp_path / "r")
+    agent = make_agent(run)
+    ep = Collector(run.task, n_envs=2, n_workers=0, seed=0).rollout(lambda o: np.zeros((2, run.task.act_dim)))
+    obs = {"observation": ep.obs[:, 5], "achieved_goal": ep.achieved[:, 5], "desired_goal": ep.desired[:, 5]}
+    agent.fitted = True
+    np.testing.assert_array_equal(agent.act(obs, explore=False), OffPolicyAgent.act(agent, obs, explore=False))
+    with pytest.raises(NotFittedError):
+        agent.act(obs, explore=True)
 
 
 def test_mpc_value_refuses_what_it_cannot_plan_with(tmp_path):
     for bad, needle in ((["rule=sac"], "rule must be one of ddpg, td3"), (["model=gp"], "ensemble or mlp"),
-                        (["workers=2"], "workers must be 1"), (["proposals=0"], "proposals")):
+                        (["workers=2"], "workers must be 1"), (["proposals=0"], "proposals"),
+                        (["test_policy=critic"], "test_policy must be one of plan, actor"),
+                        (["side_test=-1"], "side_test")):
         with pytest.raises((UserError, ValueError), match=needle):
             resolve("FetchReach", "mpc_value", 0, bad, Budget(epochs=1), tmp_path / "r")
 
