@@ -92,6 +92,11 @@ class OffPolicyConfig:
     critic_warmup: int = 0
     """cycles at the start in which only the critic learns: after --init-from, a random critic then
     cannot undo the pretrained actor"""
+    init_norm: str = "keep"
+    """after --init-from: keep (the observation and goal normalisers stay the pretrained run's, so the
+    actor's inputs keep their meaning) or update (they go on tracking the new data, as from scratch: the
+    inputs drift under the pretrained actor, which alone took a bc start on FetchPush from 0.55 to 0.05
+    within 6,000 env steps, bench/RESULTS.md)"""
     workers: int = 1
     """emulated openai/baselines workers: every cycle each worker collects one rollout of n_envs envs into
     its own replay, and every update draws batch_size transitions from each worker's replay (batch_size x
@@ -117,7 +122,8 @@ class OffPolicyConfig:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay",
                          "workers", "n_step")
-        for name, valid in (("init", INITS), ("norm_goals", ("stored", "her")), ("replay_priority", PRIORITIES)):
+        for name, valid in (("init", INITS), ("norm_goals", ("stored", "her")), ("replay_priority", PRIORITIES),
+                            ("init_norm", ("keep", "update"))):
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}")
         if min(self.n_cycles, self.critic_warmup, self.n_critics, self.min_over, self.polyak_every) < 0:
@@ -167,6 +173,7 @@ class OffPolicyAgent:
             WorkerReplays(cfg.workers, cfg.buffer_size, *dims, cfg.replay_priority)
         self.epoch = 0
         self.updates = 0
+        self.norm_frozen = False  # after --init-from with init_norm=keep
         self.device = torch.device("cpu")
 
     def to_device(self, device: str) -> None:
@@ -204,6 +211,8 @@ class OffPolicyAgent:
         self.update_normalisers(episodes)
 
     def update_normalisers(self, episodes: Episodes) -> None:
+        if self.norm_frozen:
+            return
         if self.cfg.norm_goals == "her":  # baselines: a HER-sampled batch of the new transitions
             fresh = EpisodeReplay(episodes.n_steps, *self.replay_dims)
             fresh.add(episodes)
@@ -304,6 +313,7 @@ class OffPolicyAgent:
         self.targets.actor.load_state_dict(self.nets.actor.state_dict())
         self.obs_norm.load_state_dict(state["obs_norm"])
         self.goal_norm.load_state_dict(state["goal_norm"])
+        self.norm_frozen = self.cfg.init_norm == "keep"
 
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
         """Run epochs until the budget is reached, yielding after each."""
@@ -350,6 +360,7 @@ class OffPolicyAgent:
             "rng": self.rng.bit_generator.state,
             "epoch": self.epoch,
             "updates": self.updates,
+            "norm_frozen": self.norm_frozen,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -364,3 +375,4 @@ class OffPolicyAgent:
         self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
         self.epoch, self.updates = int(state["epoch"]), int(state["updates"])
+        self.norm_frozen = bool(state.get("norm_frozen", False))

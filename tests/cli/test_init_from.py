@@ -4,6 +4,7 @@ import csv
 import json
 
 import pytest
+import torch
 
 from tests.helpers import cli, scripted_demos
 
@@ -40,6 +41,24 @@ def test_fine_tuning_starts_from_the_bc_policy(bc_run, tmp_path, agent):
               "hidden=256", "layers=3", "activation=tanh" if agent == "ppo" else "her=future")
     assert res.returncode == 0, res.stderr
     assert float(_rows(scratch)[0]["test_success_rate"]) <= 0.5
+
+
+@pytest.mark.parametrize("init_norm", ["keep", "update"])
+def test_fine_tuning_keeps_the_bc_normalisers_unless_told(bc_run, tmp_path, init_norm):
+    """init_norm=keep: after an epoch of new data the normalisers are still the bc run's (the actor's inputs
+    keep their meaning); update: they track the new data. Both survive a resume."""
+    from testbed.runs import load_checkpoint
+
+    out = tmp_path / init_norm
+    res = cli("train", "--task", "FetchReach", "--agent", "ddpg_her", "--epochs", "1", "--out", str(out),
+              "--init-from", str(bc_run), "n_cycles=2", "n_batches=2", f"init_norm={init_norm}")
+    assert res.returncode == 0, res.stderr
+    res = cli("train", "--resume", str(out), "--epochs", "2")
+    assert res.returncode == 0, res.stderr
+    bc = load_checkpoint(bc_run / "checkpoint.pt")["agent"]["obs_norm"]
+    tuned = load_checkpoint(out / "checkpoint.pt")["agent"]
+    same = all(torch.equal(torch.as_tensor(bc[k]), torch.as_tensor(tuned["obs_norm"][k])) for k in bc)
+    assert same == (init_norm == "keep") and tuned["norm_frozen"] == (init_norm == "keep")
 
 
 def test_init_from_bad_sources(bc_run, tmp_path):
