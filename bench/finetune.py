@@ -1,12 +1,14 @@
 """Pretrain by imitation, then fine-tune with RL: the dip after the switch and the env steps to 0.9.
 
     python bench/finetune.py [--task FetchPush] [--demos 100] [--steps 50000] [--seed 0]
-                             [--agents ddpg_her,ddpg_her:critic_warmup=10,sac_her,rlpd] [--out bench/out/finetune]
+                             [--agents ddpg_her ddpg_her:critic_warmup=10,init_norm=update sac_her rlpd]
+                             [--out bench/out/finetune]
 
 1. collects `--demos` scripted demos (once, into the output folder's own Minari path);
 2. trains `bc` on them (its final test success is the start the fine-tuned agents are measured against);
-3. for every agent (AGENT or AGENT:field=value,...) trains `--init-from` the bc run for `--steps` env steps
-   (20 test episodes per epoch, 10 cycles per epoch: a test every 1,000 env steps).
+3. for every agent (AGENT or AGENT:field=value,...; agents separated by spaces) trains `--init-from` the bc
+   run for `--steps` env steps (20 test episodes per epoch, 10 cycles per epoch: a test every 1,000 env steps,
+   2,000 with ddpg_her's 2 emulated workers).
 Prints per agent: the bc start, the test success of each epoch, the dip (start minus the lowest test success
 after the switch; the target: <= 0.2) and the env steps to 0.9. The from-scratch figures to compare with are
 the tuned runs of bench/RESULTS.md (issue 9: FetchPush 0.9 at a median of 220k env steps).
@@ -31,7 +33,7 @@ def main() -> None:
     p.add_argument("--demos", type=int, default=100)
     p.add_argument("--steps", type=int, default=50_000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--agents", default="ddpg_her,ddpg_her:critic_warmup=10,sac_her,rlpd")
+    p.add_argument("--agents", nargs="+", default=["ddpg_her", "ddpg_her:critic_warmup=10", "sac_her", "rlpd"])
     p.add_argument("--out", type=Path, default=Path("bench/out/finetune"))
     args = p.parse_args()
     out = args.out.resolve()
@@ -49,7 +51,7 @@ def main() -> None:
                 "--epochs", "10", "--out", str(bc_dir), "n_test=20")
     start = runs.read_metrics(bc_dir)[-1]["test_success_rate"]
     print(f"bc on {args.demos} demos: final test success {start:.2f} (the start)", flush=True)
-    for spec in args.agents.split(","):
+    for spec in args.agents:
         agent, _, extra = spec.partition(":")
         name = spec.replace(":", "_").replace("=", "").replace(",", "_")
         run_dir = out / f"{name}_{args.task}_s{args.seed}"
