@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.nets import ACTIVATIONS, INITS
+from agents.nets import ACTIVATIONS, INITS, deterministic
 from agents.rules import RULES, Nets
 from testbed.collect import Collector
 from testbed.config import require_positive
@@ -92,6 +92,12 @@ class OffPolicyConfig:
     critic_warmup: int = 0
     """cycles at the start in which only the critic learns: after --init-from, a random critic then
     cannot undo the pretrained actor"""
+    anchor: float = 0.0
+    """after --init-from: weight of an L2 pull of the actor's deterministic actions towards the start policy's
+    (a frozen copy) on every actor update's states, falling linearly to 0 over anchor_updates actor updates,
+    so the first steps of a fresh critic cannot throw the pretrained actor away; 0 = none"""
+    anchor_updates: int = 10000
+    """actor updates over which the anchor's weight falls to 0"""
     init_norm: str = "keep"
     """after --init-from: keep (the observation and goal normalisers stay the pretrained run's, so the
     actor's inputs keep their meaning) or update (they go on tracking the new data, as from scratch: the
@@ -121,7 +127,7 @@ class OffPolicyConfig:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay",
-                         "workers", "n_step")
+                         "workers", "n_step", "anchor_updates")
         for name, valid in (("init", INITS), ("norm_goals", ("stored", "her")), ("replay_priority", PRIORITIES),
                             ("init_norm", ("keep", "update"))):
             if getattr(self, name) not in valid:
@@ -137,7 +143,7 @@ class OffPolicyConfig:
                 raise ValueError(f"{name} must be in [0, 1]")
         if self.buffer_size > MAX_BUFFER:
             raise ValueError(f"buffer_size must be <= {MAX_BUFFER:,} transitions, got {self.buffer_size:,}")
-        for name in ("noise_eps", "action_l2", "target_noise", "target_noise_clip"):
+        for name in ("noise_eps", "action_l2", "target_noise", "target_noise_clip", "anchor"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("clip_obs", "clip_norm", "init_alpha", "lr_actor", "lr_critic"):
@@ -174,6 +180,8 @@ class OffPolicyAgent:
         self.epoch = 0
         self.updates = 0
         self.norm_frozen = False  # after --init-from with init_norm=keep
+        self.anchor_actor: torch.nn.Module | None = None  # after --init-from with anchor > 0: the start policy
+        self.anchor_steps = 0
         self.device = torch.device("cpu")
 
     def to_device(self, device: str) -> None:
@@ -277,16 +285,29 @@ class OffPolicyAgent:
         critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
         actor_due, grads = self.actor_due(), None
         if actor_due and self.cfg.same_params:  # the actor's loss through the critic before its step
-            actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
+            actor_loss, extra = self.actor_objective(x)
             grads = torch.autograd.grad(actor_loss, list(self.nets.actor.parameters()))
         self.critic_step(critic_loss)
         losses = {"critic_loss": critic_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item()}
         if actor_due:
             if grads is None:
-                actor_loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
+                actor_loss, extra = self.actor_objective(x)
             self.actor_step(actor_loss, extra, grads)
             losses["actor_loss"] = actor_loss.detach().item()
         return losses
+
+    def actor_objective(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        """The rule's actor loss on inputs x (N, X), plus the anchor's pull towards the start policy while its
+        weight lasts; -> (loss, the rule's extra)."""
+        loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
+        if self.anchor_actor is None or self.anchor_steps >= self.cfg.anchor_updates:
+            return loss, extra
+        weight = self.cfg.anchor * (1.0 - self.anchor_steps / self.cfg.anchor_updates)
+        self.anchor_steps += 1
+        with torch.no_grad():
+            start = deterministic(self.anchor_actor, x)
+        pull = (deterministic(self.nets.actor, x) - start).square().sum(-1).mean()
+        return loss + weight * pull, extra
 
     def starts(self, n_envs: int) -> Starts | None:
         """Where the next training rollout's episodes start: None, plain resets (her_bc may reset to demo states)."""
@@ -314,6 +335,8 @@ class OffPolicyAgent:
         self.obs_norm.load_state_dict(state["obs_norm"])
         self.goal_norm.load_state_dict(state["goal_norm"])
         self.norm_frozen = self.cfg.init_norm == "keep"
+        if self.cfg.anchor:
+            self.anchor_actor = copy.deepcopy(self.nets.actor).requires_grad_(False)
 
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
         """Run epochs until the budget is reached, yielding after each."""
@@ -361,6 +384,8 @@ class OffPolicyAgent:
             "epoch": self.epoch,
             "updates": self.updates,
             "norm_frozen": self.norm_frozen,
+            "anchor_actor": None if self.anchor_actor is None else self.anchor_actor.state_dict(),
+            "anchor_steps": self.anchor_steps,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -376,3 +401,7 @@ class OffPolicyAgent:
         self.rng.bit_generator.state = state["rng"]
         self.epoch, self.updates = int(state["epoch"]), int(state["updates"])
         self.norm_frozen = bool(state.get("norm_frozen", False))
+        self.anchor_steps = int(state.get("anchor_steps", 0))
+        if state.get("anchor_actor") is not None:
+            self.anchor_actor = copy.deepcopy(self.nets.actor).requires_grad_(False)
+            self.anchor_actor.load_state_dict(state["anchor_actor"])

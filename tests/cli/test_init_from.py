@@ -61,6 +61,33 @@ def test_fine_tuning_keeps_the_bc_normalisers_unless_told(bc_run, tmp_path, init
     assert same == (init_norm == "keep") and tuned["norm_frozen"] == (init_norm == "keep")
 
 
+def test_the_anchor_holds_the_fine_tuned_actor_near_the_bc_policy(bc_run, tmp_path):
+    """anchor=W: the actor's deterministic actions stay much closer to the bc policy's than without it, after
+    the same 40 updates; the frozen start survives a resume."""
+    from agents.nets import DeterministicActor, deterministic
+    from testbed.runs import load_checkpoint
+
+    far = {}
+    for weight in ("0", "1000"):
+        out = tmp_path / f"anchor{weight}"
+        res = cli("train", "--task", "FetchReach", "--agent", "ddpg_her", "--epochs", "1", "--out", str(out),
+                  "--init-from", str(bc_run), "n_cycles=2", "n_batches=20", f"anchor={weight}")
+        assert res.returncode == 0, res.stderr
+        state = load_checkpoint(out / "checkpoint.pt")["agent"]
+        assert (state["anchor_actor"] is None) == (weight == "0")
+        bc, tuned = (DeterministicActor(13, 4, (256,) * 3, torch.nn.Tanh) for _ in range(2))
+        bc.net.load_state_dict({k.removeprefix("net."): v for k, v in load_checkpoint(bc_run / "checkpoint.pt")
+                                ["agent"]["policy"].items()})
+        tuned.load_state_dict({k.removeprefix("actor."): v for k, v in state["nets"].items() if k.startswith("actor.")})
+        x = torch.randn(256, 13)
+        with torch.no_grad():
+            far[weight] = float((deterministic(tuned, x) - deterministic(bc, x)).abs().mean())
+    assert far["1000"] < 0.2 * far["0"], far
+    res = cli("train", "--resume", str(tmp_path / "anchor1000"), "--epochs", "2")
+    assert res.returncode == 0, res.stderr
+    assert load_checkpoint(tmp_path / "anchor1000" / "checkpoint.pt")["agent"]["anchor_steps"] == 80
+
+
 def test_init_from_bad_sources(bc_run, tmp_path):
     for args, needle in [
         (["--task", "FetchPush", "--agent", "ddpg_her", "--init-from", str(bc_run)], "was trained on FetchReach"),
