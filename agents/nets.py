@@ -32,13 +32,6 @@ class DeterministicActor(nn.Module):
         return torch.tanh(self.net(x))
 
 
-def deterministic(actor: nn.Module, x: Tensor) -> Tensor:
-    """An actor's deterministic action (B, A): pi(x), or a squashed Gaussian's tanh of its mean."""
-    if isinstance(actor, SquashedGaussianActor):
-        return actor(x, deterministic=True)[0]
-    return actor(x)
-
-
 class SquashedGaussianActor(nn.Module):
     """tanh of a diagonal Gaussian (SAC). x (B, X) -> action (B, A), log-prob (B,)."""
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.nets import ACTIVATIONS, INITS, deterministic
+from agents.nets import ACTIVATIONS, INITS
 from agents.rules import RULES, Nets
 from testbed.collect import Collector
 from testbed.config import require_positive
@@ -180,7 +180,7 @@ class OffPolicyAgent:
         self.epoch = 0
         self.updates = 0
         self.norm_frozen = False  # after --init-from with init_norm=keep
-        self.anchor_actor: torch.nn.Module | None = None  # after --init-from with anchor > 0: the start policy
+        self.anchor: Nets | None = None  # after --init-from with anchor > 0: a frozen copy of the start
         self.anchor_steps = 0
         self.device = torch.device("cpu")
 
@@ -300,13 +300,13 @@ class OffPolicyAgent:
         """The rule's actor loss on inputs x (N, X), plus the anchor's pull towards the start policy while its
         weight lasts; -> (loss, the rule's extra)."""
         loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
-        if self.anchor_actor is None or self.anchor_steps >= self.cfg.anchor_updates:
+        if self.anchor is None or self.anchor_steps >= self.cfg.anchor_updates:
             return loss, extra
         weight = self.cfg.anchor * (1.0 - self.anchor_steps / self.cfg.anchor_updates)
         self.anchor_steps += 1
         with torch.no_grad():
-            start = deterministic(self.anchor_actor, x)
-        pull = (deterministic(self.nets.actor, x) - start).square().sum(-1).mean()
+            start = self.rule.act(self.anchor, x, False)
+        pull = (self.rule.act(self.nets, x, False) - start).square().sum(-1).mean()
         return loss + weight * pull, extra
 
     def starts(self, n_envs: int) -> Starts | None:
@@ -336,7 +336,7 @@ class OffPolicyAgent:
         self.goal_norm.load_state_dict(state["goal_norm"])
         self.norm_frozen = self.cfg.init_norm == "keep"
         if self.cfg.anchor:
-            self.anchor_actor = copy.deepcopy(self.nets.actor).requires_grad_(False)
+            self.anchor = copy.deepcopy(self.nets).requires_grad_(False)
 
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
         """Run epochs until the budget is reached, yielding after each."""
@@ -384,7 +384,7 @@ class OffPolicyAgent:
             "epoch": self.epoch,
             "updates": self.updates,
             "norm_frozen": self.norm_frozen,
-            "anchor_actor": None if self.anchor_actor is None else self.anchor_actor.state_dict(),
+            "anchor_actor": None if self.anchor is None else self.anchor.actor.state_dict(),
             "anchor_steps": self.anchor_steps,
         }
 
@@ -403,5 +403,5 @@ class OffPolicyAgent:
         self.norm_frozen = bool(state.get("norm_frozen", False))
         self.anchor_steps = int(state.get("anchor_steps", 0))
         if state.get("anchor_actor") is not None:
-            self.anchor_actor = copy.deepcopy(self.nets.actor).requires_grad_(False)
-            self.anchor_actor.load_state_dict(state["anchor_actor"])
+            self.anchor = copy.deepcopy(self.nets).requires_grad_(False)
+            self.anchor.actor.load_state_dict(state["anchor_actor"])

@@ -64,7 +64,7 @@ def test_fine_tuning_keeps_the_bc_normalisers_unless_told(bc_run, tmp_path, init
 def test_the_anchor_holds_the_fine_tuned_actor_near_the_bc_policy(bc_run, tmp_path):
     """anchor=W: the actor's deterministic actions stay much closer to the bc policy's than without it, after
     the same 40 updates; the frozen start survives a resume."""
-    from agents.nets import DeterministicActor, deterministic
+    from agents.nets import DeterministicActor
     from testbed.runs import load_checkpoint
 
     far = {}
@@ -81,7 +81,7 @@ def test_the_anchor_holds_the_fine_tuned_actor_near_the_bc_policy(bc_run, tmp_pa
         tuned.load_state_dict({k.removeprefix("actor."): v for k, v in state["nets"].items() if k.startswith("actor.")})
         x = torch.randn(256, 13)
         with torch.no_grad():
-            far[weight] = float((deterministic(tuned, x) - deterministic(bc, x)).abs().mean())
+            far[weight] = float((tuned(x) - bc(x)).abs().mean())
     assert far["1000"] < 0.2 * far["0"], far
     res = cli("train", "--resume", str(tmp_path / "anchor1000"), "--epochs", "2")
     assert res.returncode == 0, res.stderr
