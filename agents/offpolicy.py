@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from agents.nets import ACTIVATIONS, INITS
-from agents.rules import RULES, Nets
+from agents.rules import RULES, Nets, target_min
 from testbed.collect import Collector
 from testbed.config import require_positive
 from testbed.errors import UserError
@@ -98,6 +98,10 @@ class OffPolicyConfig:
     so the first steps of a fresh critic cannot throw the pretrained actor away; 0 = none"""
     anchor_updates: int = 10000
     """actor updates over which the anchor's weight falls to 0"""
+    ibrl: bool = False
+    """after --init-from: keep the start policy (a frozen copy) beside the actor, and both act and bootstrap
+    with whichever of the two actions the critics value more (IBRL, Hu et al. 2023), so an actor that
+    drifts while its critic is young cannot take the agent below its start"""
     init_norm: str = "keep"
     """after --init-from: keep (the observation and goal normalisers stay the pretrained run's, so the
     actor's inputs keep their meaning) or update (they go on tracking the new data, as from scratch: the
@@ -180,8 +184,9 @@ class OffPolicyAgent:
         self.epoch = 0
         self.updates = 0
         self.norm_frozen = False  # after --init-from with init_norm=keep
-        self.anchor: Nets | None = None  # after --init-from with anchor > 0: a frozen copy of the start
+        self.start: Nets | None = None  # after --init-from with anchor > 0 or ibrl: a frozen copy of the start
         self.anchor_steps = 0
+        self.start_taken = self.start_seen = 0  # ibrl: exploring steps that took the start's action, and all
         self.device = torch.device("cpu")
 
     def to_device(self, device: str) -> None:
@@ -201,13 +206,26 @@ class OffPolicyAgent:
         """Actions (B, A) in [-1, 1] for a batched observation."""
         x = self._inputs(obs["observation"], obs["desired_goal"])
         with torch.no_grad():
-            a = self.rule.act(self.nets, x, explore).cpu().numpy()
+            a = self.rule.act(self.nets, x, explore)
+            if self.cfg.ibrl and self.start is not None:
+                a = self._ibrl_choice(x, a, explore)
+            a = a.cpu().numpy()
         if explore and self.rule.baselines_noise:
             a = np.clip(a + self.cfg.noise_eps * self.rng.standard_normal(a.shape), -1.0, 1.0)
             random = self.rng.uniform(-1.0, 1.0, a.shape)
             take = self.rng.random((a.shape[0], 1)) < self.cfg.random_eps
             a = np.where(take, random, a)
         return a.astype(np.float32)
+
+    def _ibrl_choice(self, x: torch.Tensor, a: torch.Tensor, explore: bool) -> torch.Tensor:
+        """Per row, the actor's action a (B, A) or the start policy's, whichever the critics' minimum values
+        more. -> (B, A)"""
+        start = self.rule.act(self.start, x, False)
+        take = self.nets.critic(x, start).min(0).values > self.nets.critic(x, a).min(0).values  # (B,)
+        if explore:
+            self.start_taken += int(take.sum())
+            self.start_seen += take.numel()
+        return torch.where(take.unsqueeze(-1), start, a)
 
     # learning ---------------------------------------------------------------------------------
     def observe(self, episodes: Episodes, worker: int = 0) -> None:
@@ -242,6 +260,9 @@ class OffPolicyAgent:
         """r + discount * V'(x2), clipped to the range the rewards allow. -> (N,)."""
         with torch.no_grad():
             v2 = self.rule.next_value(self.nets, self.targets, x2, self.cfg)
+            if self.cfg.ibrl and self.start is not None:  # bootstrap from the better of the two policies
+                v2 = torch.maximum(v2, target_min(self.targets.critic(x2, self.rule.act(self.start, x2, False)),
+                                                  self.cfg))
             return (reward + discount * v2).clamp(*self.target_range)
 
     def critic_step(self, loss: torch.Tensor) -> None:
@@ -300,12 +321,12 @@ class OffPolicyAgent:
         """The rule's actor loss on inputs x (N, X), plus the anchor's pull towards the start policy while its
         weight lasts; -> (loss, the rule's extra)."""
         loss, extra = self.rule.actor_loss(self.nets, x, self.cfg)
-        if self.anchor is None or self.anchor_steps >= self.cfg.anchor_updates:
+        if self.start is None or not self.cfg.anchor or self.anchor_steps >= self.cfg.anchor_updates:
             return loss, extra
         weight = self.cfg.anchor * (1.0 - self.anchor_steps / self.cfg.anchor_updates)
         self.anchor_steps += 1
         with torch.no_grad():
-            start = self.rule.act(self.anchor, x, False)
+            start = self.rule.act(self.start, x, False)
         pull = (self.rule.act(self.nets, x, False) - start).square().sum(-1).mean()
         return loss + weight * pull, extra
 
@@ -335,8 +356,8 @@ class OffPolicyAgent:
         self.obs_norm.load_state_dict(state["obs_norm"])
         self.goal_norm.load_state_dict(state["goal_norm"])
         self.norm_frozen = self.cfg.init_norm == "keep"
-        if self.cfg.anchor:
-            self.anchor = copy.deepcopy(self.nets).requires_grad_(False)
+        if self.cfg.anchor or self.cfg.ibrl:
+            self.start = copy.deepcopy(self.nets).requires_grad_(False)
 
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
         """Run epochs until the budget is reached, yielding after each."""
@@ -360,6 +381,9 @@ class OffPolicyAgent:
                 if not every:
                     self.rule.move_targets(self.nets, self.targets, self.cfg.polyak)
                 self.after_cycle(sums, counts)
+            if self.start_seen:
+                sums["start_share"], counts["start_share"] = self.start_taken, self.start_seen
+                self.start_taken = self.start_seen = 0
             self.epoch += 1
             yield EpochStats(
                 epoch=self.epoch,
@@ -384,7 +408,7 @@ class OffPolicyAgent:
             "epoch": self.epoch,
             "updates": self.updates,
             "norm_frozen": self.norm_frozen,
-            "anchor_actor": None if self.anchor is None else self.anchor.actor.state_dict(),
+            "start_actor": None if self.start is None else self.start.actor.state_dict(),
             "anchor_steps": self.anchor_steps,
         }
 
@@ -402,6 +426,7 @@ class OffPolicyAgent:
         self.epoch, self.updates = int(state["epoch"]), int(state["updates"])
         self.norm_frozen = bool(state.get("norm_frozen", False))
         self.anchor_steps = int(state.get("anchor_steps", 0))
-        if state.get("anchor_actor") is not None:
-            self.anchor = copy.deepcopy(self.nets).requires_grad_(False)
-            self.anchor.actor.load_state_dict(state["anchor_actor"])
+        start = state.get("start_actor", state.get("anchor_actor"))  # anchor_actor: checkpoints before ibrl
+        if start is not None:
+            self.start = copy.deepcopy(self.nets).requires_grad_(False)
+            self.start.actor.load_state_dict(start)

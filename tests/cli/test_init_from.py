@@ -74,7 +74,7 @@ def test_the_anchor_holds_the_fine_tuned_actor_near_the_bc_policy(bc_run, tmp_pa
                   "--init-from", str(bc_run), "n_cycles=2", "n_batches=20", f"anchor={weight}")
         assert res.returncode == 0, res.stderr
         state = load_checkpoint(out / "checkpoint.pt")["agent"]
-        assert (state["anchor_actor"] is None) == (weight == "0")
+        assert (state["start_actor"] is None) == (weight == "0")
         bc, tuned = (DeterministicActor(13, 4, (256,) * 3, torch.nn.Tanh) for _ in range(2))
         bc.net.load_state_dict({k.removeprefix("net."): v for k, v in load_checkpoint(bc_run / "checkpoint.pt")
                                 ["agent"]["policy"].items()})
@@ -86,6 +86,22 @@ def test_the_anchor_holds_the_fine_tuned_actor_near_the_bc_policy(bc_run, tmp_pa
     res = cli("train", "--resume", str(tmp_path / "anchor1000"), "--epochs", "2")
     assert res.returncode == 0, res.stderr
     assert load_checkpoint(tmp_path / "anchor1000" / "checkpoint.pt")["agent"]["anchor_steps"] == 80
+
+
+def test_ibrl_logs_how_often_the_start_policy_acts_and_survives_a_resume(bc_run, tmp_path):
+    from testbed.runs import load_checkpoint
+
+    out = tmp_path / "ibrl"
+    res = cli("train", "--task", "FetchReach", "--agent", "td3_her", "--epochs", "1", "--out", str(out),
+              "--init-from", str(bc_run), "n_cycles=2", "n_batches=5", "ibrl=true")
+    assert res.returncode == 0, res.stderr
+    assert 0.0 <= float(_rows(out)[0]["start_share"]) <= 1.0
+    res = cli("train", "--resume", str(out), "--epochs", "2")
+    assert res.returncode == 0, res.stderr
+    start = load_checkpoint(out / "checkpoint.pt")["agent"]["start_actor"]
+    bc = load_checkpoint(bc_run / "checkpoint.pt")["agent"]["policy"]
+    assert all(torch.equal(start[k], bc[k]) for k in bc)  # the frozen start is still the bc policy
+    assert len(_rows(out)) == 2 and _rows(out)[1]["start_share"] != ""
 
 
 def test_init_from_bad_sources(bc_run, tmp_path):
