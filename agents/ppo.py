@@ -59,10 +59,15 @@ class PPOConfig:
     """tanh or relu between hidden layers"""
     squash: bool = False
     """tanh on the policy mean, as a bc network has (set by --init-from a bc run)"""
+    init_norm: str = "keep"
+    """after --init-from: keep (the observation and goal normalisers stay the bc run's, so the policy's
+    inputs keep their meaning) or update (they go on tracking the new data, as from scratch)"""
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
+        if self.init_norm not in ("keep", "update"):
+            raise ValueError(f"init_norm must be one of keep, update, got {self.init_norm!r}")
         require_positive(self, "rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.lr > 0):
             raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
@@ -154,6 +159,7 @@ class PPOAgent:
         self.gen = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng([seed, 11])
         self.epoch = 0
+        self.norm_frozen = False  # after --init-from with init_norm=keep
 
     def _inputs(self, obs: Obs) -> torch.Tensor:
         """(B, D+G) normalised input."""
@@ -208,8 +214,9 @@ class PPOAgent:
             for _ in range(self.n_cycles):
                 data, eps = self._collect(collector)
                 for e in eps:
-                    self.obs_norm.update(e.obs)
-                    self.goal_norm.update(e.desired)
+                    if not self.norm_frozen:
+                        self.obs_norm.update(e.obs)
+                        self.goal_norm.update(e.desired)
                     success.append(e.success[:, -1])
                     returns.append(e.rewards.sum(1))
                 losses.append(self._update(data))
@@ -234,11 +241,12 @@ class PPOAgent:
         self.net.pi.load_state_dict(net)
         self.obs_norm.load_state_dict(state["obs_norm"])
         self.goal_norm.load_state_dict(state["goal_norm"])
+        self.norm_frozen = self.cfg.init_norm == "keep"
 
     def state_dict(self) -> dict[str, Any]:
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(), "obs_norm": self.obs_norm.state_dict(),
                 "goal_norm": self.goal_norm.state_dict(), "gen": self.gen.get_state(),
-                "rng": self.rng.bit_generator.state, "epoch": self.epoch}
+                "rng": self.rng.bit_generator.state, "epoch": self.epoch, "norm_frozen": self.norm_frozen}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["net"])
@@ -248,3 +256,4 @@ class PPOAgent:
         self.gen.set_state(state["gen"])
         self.rng.bit_generator.state = state["rng"]
         self.epoch = int(state["epoch"])
+        self.norm_frozen = bool(state.get("norm_frozen", False))

@@ -43,15 +43,18 @@ def test_fine_tuning_starts_from_the_bc_policy(bc_run, tmp_path, agent):
     assert float(_rows(scratch)[0]["test_success_rate"]) <= 0.5
 
 
+@pytest.mark.parametrize("agent", ["ddpg_her", "ppo"])
 @pytest.mark.parametrize("init_norm", ["keep", "update"])
-def test_fine_tuning_keeps_the_bc_normalisers_unless_told(bc_run, tmp_path, init_norm):
+def test_fine_tuning_keeps_the_bc_normalisers_unless_told(bc_run, tmp_path, agent, init_norm):
     """init_norm=keep: after an epoch of new data the normalisers are still the bc run's (the actor's inputs
     keep their meaning); update: they track the new data. Both survive a resume."""
     from testbed.runs import load_checkpoint
 
     out = tmp_path / init_norm
-    res = cli("train", "--task", "FetchReach", "--agent", "ddpg_her", "--epochs", "1", "--out", str(out),
-              "--init-from", str(bc_run), "n_cycles=2", "n_batches=2", f"init_norm={init_norm}")
+    tiny = ["n_cycles=2", "n_batches=2"] if agent == "ddpg_her" else ["n_cycles=1", "rollouts_per_cycle=1",
+                                                                      "update_epochs=1"]
+    res = cli("train", "--task", "FetchReach", "--agent", agent, "--epochs", "1", "--out", str(out),
+              "--init-from", str(bc_run), *tiny, f"init_norm={init_norm}")
     assert res.returncode == 0, res.stderr
     res = cli("train", "--resume", str(out), "--epochs", "2")
     assert res.returncode == 0, res.stderr
