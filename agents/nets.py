@@ -3,11 +3,25 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor, nn
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Torch on one thread inside: for acting on a few rows, where a second intra-op thread only waits for a
+    core that an env worker is polling on (FetchPush, 2 cores: 3 ms instead of 0.3 ms per IBRL choice)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def mlp(inp: int, out: int, hidden: tuple[int, ...], act: type[nn.Module] = nn.ReLU,

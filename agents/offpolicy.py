@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.nets import ACTIVATIONS, INITS
+from agents.nets import ACTIVATIONS, INITS, one_thread
 from agents.rules import RULES, Nets, target_min
 from testbed.collect import Collector
 from testbed.config import require_positive
@@ -205,7 +205,7 @@ class OffPolicyAgent:
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
         """Actions (B, A) in [-1, 1] for a batched observation."""
         x = self._inputs(obs["observation"], obs["desired_goal"])
-        with torch.no_grad():
+        with torch.no_grad(), one_thread():
             a = self.rule.act(self.nets, x, explore)
             if self.cfg.ibrl and self.start is not None:
                 a = self._ibrl_choice(x, a, explore)
