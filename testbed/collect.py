@@ -114,9 +114,9 @@ SPIN_S = 0.005
 """How long a waiting side polls before it sleeps: a sleeping vCPU takes ~0.5 ms to wake, an env step ~1 ms."""
 
 
-def _wait(conn: Any) -> Any:
-    """Receive from conn, polling for SPIN_S first, then blocking."""
-    deadline = time.perf_counter() + SPIN_S
+def _wait(conn: Any, spin: float = SPIN_S) -> Any:
+    """Receive from conn, polling for `spin` seconds first, then blocking."""
+    deadline = time.perf_counter() + spin
     while not conn.poll() and time.perf_counter() < deadline:
         pass
     return conn.recv()
@@ -126,12 +126,16 @@ def _worker(task: Task, lo: int, hi: int, raw: dict[str, Any], n: int, n_state: 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     group = _EnvGroup(task, lo, hi, _Shared(task, n, raw=raw, n_state=n_state))
     conn.send("ready")
+    spin = SPIN_S
     while True:
+        start = time.perf_counter()
         try:
-            cmd, arg = _wait(conn)
+            cmd, arg = _wait(conn, spin)
         except (EOFError, OSError):  # the main process is gone (killed): leave quietly
             group.close()
             return
+        # a policy slower than the spin (a planner) gets this core back: block until the waits are short again
+        spin = SPIN_S if time.perf_counter() - start < SPIN_S else 0.0
         if cmd == "close":
             group.close()
             conn.send(None)
