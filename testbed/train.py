@@ -180,6 +180,10 @@ def inherited_overrides(source: Run, target: AgentSpec, given: list[str]) -> lis
     return out + (["squash=true"] if "squash" in names and "squash" not in mine else [])
 
 
+START_SETTINGS = ("anchor", "ibrl")
+"""agent settings that only mean something after --init-from (they hold or choose the start policy)"""
+
+
 def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> list[dict[str, Any]]:
     """Train until the budget, writing a row and a checkpoint per epoch. Returns the metric rows.
 
@@ -190,6 +194,9 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
     torch.set_num_threads(run.train_cfg.torch_threads or os.cpu_count() or 1)
     seed_everything(run.seed)
     agent = make_agent(run)  # before the run folder exists: an agent's bad input leaves nothing behind
+    started = [f for f in START_SETTINGS if getattr(run.agent_cfg, f, False)]
+    if run.init_from is None and not resume and started:
+        raise UserError(f"{', '.join(started)} act on the start policy of --init-from RUN; give one, or drop them")
     if run.init_from is not None and not resume:
         source, state = init_source(Path(run.init_from), run.task)
         if not hasattr(agent, "init_policy"):
