@@ -138,7 +138,7 @@ def _stats_section(preset: Preset, results: list[dict]) -> list[str]:
     """Per task and agent IQM [95% CI] over seeds; the aggregate over tasks; probabilities of improvement."""
     lines = ["", "## Over seeds, as rliable reports: IQM [95% stratified-bootstrap interval]", "",
              "| task | agent | seeds | final success | best success | env steps to 0.9 |", "|---|---|---|---|---|---|"]
-    few = False
+    few = mean_only = False
     for task in preset.tasks:
         for agent in preset.agents:
             r = next((x for x in results if x["task"] == task and x["agent"] == agent), None)
@@ -146,10 +146,13 @@ def _stats_section(preset: Preset, results: list[dict]) -> list[str]:
                 continue
             n = int(r["n_seeds"])
             few |= n < 3
+            mean_only |= n < 4
             lines.append(f"| {task} | {agent} | {n}{' (!)' if n < 3 else ''} | {_fmt(r, 'final')} | "
                          f"{_fmt(r, 'best')} | {_fmt(r, 'steps_to_0.9', 0)} |")
     if few:
         lines += ["", "(!) fewer than 3 seeds: the interval is not to be trusted; run more seeds (`--seeds 0-4`)."]
+    if mean_only:
+        lines += ["", "Over fewer than 4 seeds the IQM cuts nothing from either end: it is the plain mean."]
     matrices = final_matrices(preset, results)
     if len(preset.tasks) > 1 and matrices:
         lines += ["", "Aggregate over tasks (final success, runs x tasks, stratified by task):", "",

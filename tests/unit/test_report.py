@@ -42,6 +42,7 @@ def test_report_gives_iqm_intervals_seed_counts_and_improvement(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "| her_bc | ddpg_her | 1.00 |" in md  # her_bc's final success beats every ddpg_her seed
     assert "not reached" in md and "Aggregate over tasks" in md and "(!)" not in md
+    assert "it is the plain mean" in md  # 3 seeds: the IQM says so
     assert (tmp_path / "profiles.png").stat().st_size > 3000 and (tmp_path / "success.png").exists()
 
 
