@@ -10,7 +10,9 @@
    run for `--steps` env steps (20 test episodes per epoch, 10 cycles per epoch: a test every 1,000 env steps,
    2,000 with ddpg_her's 2 emulated workers).
 Prints per agent: the bc start, the test success of each epoch, the dip (start minus the lowest test success
-after the switch; the target: <= 0.2) and the env steps to 0.9. The from-scratch figures to compare with are
+after the switch; the target: <= 0.2; also start minus the lowest mean of 3 consecutive tests, since the lowest
+of 25 readings of 20 episodes each sits ~0.2 under a steady policy's success by noise alone) and the env steps
+to 0.9. The from-scratch figures to compare with are
 the tuned runs of bench/RESULTS.md (issue 9: FetchPush 0.9 at a median of 220k env steps).
 """
 
@@ -66,8 +68,9 @@ def main() -> None:
         first = next((int(r["env_steps"]) for r in rows if r["test_success_rate"] >= 0.9), None)
         print(f"{spec}: " + " ".join(f"{c:.2f}" for c in curve), flush=True)
         reached = str(first) if first is not None else f"not by {rows[-1]['env_steps']:.0f}"
-        print(f"  dip {start - min(curve):+.2f} below the bc start; env steps to 0.9: {reached}; "
-              f"wall {rows[-1]['wall_s']:.0f} s", flush=True)
+        smooth = min(sum(curve[i:i + 3]) / 3 for i in range(max(1, len(curve) - 2)))
+        print(f"  dip {start - min(curve):+.2f} below the bc start ({start - smooth:+.2f} for the lowest mean of 3 "
+              f"consecutive tests); env steps to 0.9: {reached}; wall {rows[-1]['wall_s']:.0f} s", flush=True)
 
 
 if __name__ == "__main__":
