@@ -115,6 +115,7 @@ def test_init_from_bad_sources(bc_run, tmp_path):
          "cannot start from another run"),
         (["--task", "FetchReach", "--agent", "ddpg_her", "ibrl=true"], "act on the start policy of --init-from"),
         (["--task", "FetchReach", "--agent", "td3_her", "anchor=10"], "act on the start policy of --init-from"),
+        (["--task", "FetchPush", "--agent", "ddpg_her", "settings=finetune"], "anchor, ibrl act on the start policy"),
     ]:
         res = cli("train", *args, "--epochs", "1", "--out", str(tmp_path / "x"))
         assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, res.stderr
