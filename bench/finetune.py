@@ -5,7 +5,8 @@
                              [--out bench/out/finetune]
 
 1. collects `--demos` scripted demos (once, into the output folder's own Minari path);
-2. trains `bc` on them (its final test success is the start the fine-tuned agents are measured against);
+2. trains `bc` on them (its final test success is the start the fine-tuned agents are measured against; a
+   Gaussian head for sac_her and rlpd, whose actors are Gaussians; an MSE head for the others);
 3. for every agent (AGENT or AGENT:field=value,...; agents separated by spaces) trains `--init-from` the bc
    run for `--steps` env steps (20 test episodes per epoch, 10 cycles per epoch: a test every 1,000 env steps,
    2,000 with ddpg_her's 2 emulated workers).
@@ -29,6 +30,21 @@ def testbed(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "testbed.cli", *args], check=True)
 
 
+GAUSSIAN = ("sac_her", "rlpd")
+"""agents whose actor is a Gaussian: they start from a bc run with head=gaussian, the others from head=mse"""
+
+
+def bc_start(out: Path, task: str, dataset: str, seed: int, head: str) -> tuple[Path, float]:
+    """The bc run an agent fine-tunes from (trained once per seed and head) and its final test success."""
+    from testbed import runs
+
+    bc_dir = out / (f"bc_{task}_s{seed}" + ("_gaussian" if head == "gaussian" else ""))
+    if not (bc_dir / "checkpoint.pt").exists():
+        testbed("train", "--task", task, "--agent", "bc", "--demos", dataset, "--seed", str(seed),
+                "--epochs", "10", "--out", str(bc_dir), "n_test=20", f"head={head}")
+    return bc_dir, runs.read_metrics(bc_dir)[-1]["test_success_rate"]
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--task", default="FetchPush")
@@ -47,14 +63,11 @@ def main() -> None:
 
     if dataset not in local_ids():
         testbed("demos", "collect", "--task", args.task, "--episodes", str(args.demos), "--id", dataset)
-    bc_dir = out / f"bc_{args.task}_s{args.seed}"
-    if not (bc_dir / "checkpoint.pt").exists():
-        testbed("train", "--task", args.task, "--agent", "bc", "--demos", dataset, "--seed", str(args.seed),
-                "--epochs", "10", "--out", str(bc_dir), "n_test=20")
-    start = runs.read_metrics(bc_dir)[-1]["test_success_rate"]
-    print(f"bc on {args.demos} demos: final test success {start:.2f} (the start)", flush=True)
     for spec in args.agents:
         agent, _, extra = spec.partition(":")
+        head = "gaussian" if agent in GAUSSIAN else "mse"
+        bc_dir, start = bc_start(out, args.task, dataset, args.seed, head)
+        print(f"bc ({head} head) on {args.demos} demos: final test success {start:.2f} (the start)", flush=True)
         name = spec.replace(":", "_").replace("=", "").replace(",", "_")
         run_dir = out / f"{name}_{args.task}_s{args.seed}"
         given = [o for o in extra.split(",") if o]
