@@ -87,6 +87,9 @@ def xavier_init(module: nn.Module) -> None:
 INITS = {"torch": lambda module: None, "xavier": xavier_init}
 """Weight initialisers by name; `torch` keeps PyTorch's default (Kaiming-uniform weights and biases)."""
 
+INIT_NORMS = ("keep", "update")
+"""what the normalisers do after --init-from: keep the bc run's, or go on tracking the new data"""
+
 
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, polyak: float) -> None:

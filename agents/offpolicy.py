@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.nets import ACTIVATIONS, INITS, one_thread
+from agents.nets import ACTIVATIONS, INIT_NORMS, INITS, one_thread
 from agents.rules import RULES, Nets, target_min
 from testbed.collect import Collector
 from testbed.config import require_positive
@@ -133,7 +133,7 @@ class OffPolicyConfig:
         require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay",
                          "workers", "n_step", "anchor_updates")
         for name, valid in (("init", INITS), ("norm_goals", ("stored", "her")), ("replay_priority", PRIORITIES),
-                            ("init_norm", ("keep", "update"))):
+                            ("init_norm", INIT_NORMS)):
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}")
         if min(self.n_cycles, self.critic_warmup, self.n_critics, self.min_over, self.polyak_every) < 0:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.nets import ACTIVATIONS, mlp
+from agents.nets import ACTIVATIONS, INIT_NORMS, mlp
 from testbed.collect import Collector
 from testbed.config import require_positive
 from testbed.errors import UserError
@@ -66,8 +66,8 @@ class PPOConfig:
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
-        if self.init_norm not in ("keep", "update"):
-            raise ValueError(f"init_norm must be one of keep, update, got {self.init_norm!r}")
+        if self.init_norm not in INIT_NORMS:
+            raise ValueError(f"init_norm must be one of {', '.join(INIT_NORMS)}, got {self.init_norm!r}")
         require_positive(self, "rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.lr > 0):
             raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
