@@ -259,10 +259,12 @@ class OffPolicyAgent:
     def td_target(self, x2: torch.Tensor, reward: torch.Tensor, discount: float | torch.Tensor) -> torch.Tensor:
         """r + discount * V'(x2), clipped to the range the rewards allow. -> (N,)."""
         with torch.no_grad():
-            v2 = self.rule.next_value(self.nets, self.targets, x2, self.cfg)
-            if self.cfg.ibrl and self.start is not None:  # bootstrap from the better of the two policies
-                v2 = torch.maximum(v2, target_min(self.targets.critic(x2, self.rule.act(self.start, x2, False)),
-                                                  self.cfg))
+            q2, bonus = self.rule.next_value(self.nets, self.targets, x2, self.cfg)
+            v2 = q2 + bonus
+            if self.cfg.ibrl and self.start is not None:  # bootstrap from the better of the two policies, by
+                # the critics' plain values: the start policy is deterministic and earns no entropy bonus
+                q_start = target_min(self.targets.critic(x2, self.rule.act(self.start, x2, False)), self.cfg)
+                v2 = torch.where(q_start > q2, q_start, v2)
             return (reward + discount * v2).clamp(*self.target_range)
 
     def critic_step(self, loss: torch.Tensor) -> None:

@@ -33,7 +33,9 @@ class Rule(Protocol):
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets: ...
     def make_extra_opt(self, nets: Nets, cfg: Any) -> torch.optim.Optimizer | None: ...
     def act(self, nets: Nets, x: Tensor, explore: bool) -> Tensor: ...
-    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor: ...
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> tuple[Tensor, Tensor | float]: ...
+    """The target critics' value of the next action at x2 (B,), and the entropy bonus the target adds to it
+    ((B,), or 0 for a deterministic actor)."""
     def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]: ...
     def after_actor_step(self, nets: Nets, extra_opt: Any, extra: Any) -> None: ...
     def delay(self, cfg: Any) -> int: ...
@@ -61,8 +63,8 @@ class DDPG:
     def act(self, nets: Nets, x: Tensor, explore: bool) -> Tensor:
         return nets.actor(x)
 
-    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor:
-        return targets.critic(x2, targets.actor(x2))[0]
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> tuple[Tensor, Tensor | float]:
+        return targets.critic(x2, targets.actor(x2))[0], 0.0
 
     def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]:
         a = nets.actor(x)
@@ -105,10 +107,10 @@ class TD3(DDPG):
     n_critics = 2
     ensembles = True
 
-    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor:
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> tuple[Tensor, Tensor | float]:
         a2 = targets.actor(x2)
         noise = (torch.randn_like(a2) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
-        return target_min(targets.critic(x2, (a2 + noise).clamp(-1.0, 1.0)), cfg)
+        return target_min(targets.critic(x2, (a2 + noise).clamp(-1.0, 1.0)), cfg), 0.0
 
     def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]:
         a = nets.actor(x)
@@ -138,9 +140,9 @@ class SAC:
     def act(self, nets: Nets, x: Tensor, explore: bool) -> Tensor:
         return nets.actor(x, deterministic=not explore)[0]
 
-    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> Tensor:
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> tuple[Tensor, Tensor | float]:
         a2, logp2 = nets.actor(x2)
-        return target_min(targets.critic(x2, a2), cfg) - nets.log_alpha.exp() * logp2
+        return target_min(targets.critic(x2, a2), cfg), -nets.log_alpha.exp() * logp2
 
     def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]:
         a, logp = nets.actor(x)

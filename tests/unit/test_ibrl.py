@@ -52,3 +52,21 @@ def test_ibrl_bootstraps_from_the_better_policy_and_only_with_the_setting():
     a = with_ibrl.act({"observation": np.zeros((4, REACH.obs_dim)), "desired_goal": np.zeros((4, REACH.goal_dim))},
                       explore=False)
     assert a.shape == (4, REACH.act_dim) and with_ibrl.start_seen == 0  # tests do not count
+
+
+def test_ibrl_with_sac_picks_by_plain_values_and_adds_the_bonus_only_to_the_actor():
+    """SAC's target is the soft value q2 - alpha log pi; the deterministic start earns no entropy bonus, so the
+    choice compares the critics' plain values and a row taken from the start bootstraps its plain value."""
+    agent = _fine_tuned("sac", ibrl=True)
+    x2 = torch.randn(256, REACH.obs_dim + REACH.goal_dim)
+    r = torch.full((256,), -1.0)
+    torch.manual_seed(1)
+    y = agent.td_target(x2, r, 0.98)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        q2, bonus = agent.rule.next_value(agent.nets, agent.targets, x2, agent.cfg)
+        q_start = agent.targets.critic(x2, agent.start.actor(x2, deterministic=True)[0]).min(0).values
+    take = q_start > q2
+    assert 0 < int(take.sum()) < 256  # both policies win somewhere
+    expected = r + 0.98 * torch.where(take, q_start, q2 + bonus)
+    torch.testing.assert_close(y, expected.clamp(*agent.target_range))
