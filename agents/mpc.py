@@ -28,6 +28,7 @@ from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
 from world_models.common import episode_transitions, part_errors
 from world_models.cost import CostConfig, make_batched_cost, make_cost
+from world_models.ensemble import native_bf16
 from world_models.registry import get_model
 
 SAMPLING = ("random", "cem", "icem", "mppi")
@@ -38,6 +39,9 @@ def model_from_settings(name: str, settings: str, task: Task, seed: int) -> Any:
     """World model `name` for `task`, its config from comma-separated field=value `settings` (checked)."""
     spec = get_model(name)
     cfg = build(spec.config_cls, split_overrides(_settings(settings), {"m": spec.config_cls})["m"], f"model {name}")
+    if getattr(cfg, "plan_dtype", "float32") == "bfloat16" and not native_bf16():
+        raise UserError("model_settings: plan_dtype=bfloat16 needs a CPU with bfloat16 matmuls (amx_bf16 or "
+                        "avx512_bf16); this one has neither and would plan ~20x slower; use plan_dtype=float32")
     return spec.make(task, cfg, seed)
 
 

@@ -1,13 +1,14 @@
 """Time one plan of the sampling planners on a PETS-sized model cost, and one IPOPT MPC solve.
 
     python bench/plan_speed.py [--threads 2] [--repeats 10] [--particles 1 5] [--dtype float32 bfloat16]
-                               [--skip-casadi]
+                               [--propagation ts1 tsinf] [--skip-casadi]
 
 model cost: a FetchPush rollout (D=25, A=4) of the testbed's EnsembleModel at PETS' size: 5 members
 (all elites) of 4 hidden layers of 200 SiLU units (inputs D + A = 29, outputs mean and log-variance,
 2 x D) step P x particles states through the 15 horizon steps with TS1 propagation (rows dealt evenly
-over the members, one sample each), and the cost is the squared distance of the predicted achieved goal
-to a goal, summed over steps, averaged over particles. --dtype bfloat16 runs the layers after the first
+over the members, one sample each; --propagation tsinf keeps each row on one member, PETS' TS-infinity),
+and the cost is the squared distance of the predicted achieved goal to a goal, summed over steps,
+averaged over particles. --dtype bfloat16 runs the layers after the first
 in bfloat16 (EnsembleConfig.plan_dtype).
 trivial cost: sum of squared actions, so the figure is the planner's own overhead.
 model alone: the model cost called iterations x on one (P, H, A) batch without a planner.
@@ -28,19 +29,19 @@ import torch
 from planners import CasadiConfig, CasadiMPC, CEMConfig, ICEMConfig, MPPIConfig, RandomConfig, make_planner
 from testbed.protocols import Transitions
 from testbed.tasks import get_task
-from world_models.ensemble import PLAN_DTYPES, EnsembleConfig, EnsembleModel
+from world_models.ensemble import PLAN_DTYPES, PROPAGATIONS, EnsembleConfig, EnsembleModel
 
 D, A, H, POP, ITERS, MEMBERS, HIDDEN, LAYERS = 25, 4, 15, 500, 5, 5, 200, 4
 
 
-def ensemble_cost(particles: int, dtype: str, seed: int = 0):
+def ensemble_cost(particles: int, dtype: str, propagation: str = "ts1", seed: int = 0):
     """A TrajectoryCost (P, H, A) -> (P,) that rolls a PETS-sized EnsembleModel of FetchPush forward.
 
-    The model is the testbed's own (5 members, all elites, 4 x 200 SiLU, TS1 propagation, `plan_dtype`
+    The model is the testbed's own (5 members, all elites, 4 x 200 SiLU, `propagation`, `plan_dtype`
     = dtype), fitted for one epoch on random FetchPush-shaped data: only its size matters for speed."""
     task = get_task("FetchPush")
     cfg = EnsembleConfig(members=MEMBERS, elites=MEMBERS, hidden=HIDDEN, layers=LAYERS, max_epochs=1,
-                         plan_dtype=dtype)
+                         plan_dtype=dtype, propagation=propagation)
     model = EnsembleModel(task, cfg, seed=seed)
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=(2000, D)).astype(np.float32)
@@ -120,6 +121,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--particles", type=int, nargs="+", default=[1, 5])
     p.add_argument("--dtype", nargs="+", default=["float32", "bfloat16"], choices=list(PLAN_DTYPES))
+    p.add_argument("--propagation", nargs="+", default=["ts1"], choices=list(PROPAGATIONS))
     p.add_argument("--skip-casadi", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -134,10 +136,10 @@ def main() -> None:
     for name, cfg in planners.items():
         ms = time_plan(make_planner(name, cfg, A, 0), trivial, args.repeats)
         print(f"{name:6s} trivial cost (planner overhead): {ms:7.2f} ms/plan")
-    for dtype, particles in itertools.product(args.dtype, args.particles):
-        cost = ensemble_cost(particles, dtype)
+    for prop, dtype, particles in itertools.product(args.propagation, args.dtype, args.particles):
+        cost = ensemble_cost(particles, dtype, prop)
         model = time_model(cost, ITERS, args.repeats)
-        print(f"{dtype}, particles={particles} ({POP * particles} rows per step): model alone x{ITERS}: "
+        print(f"{prop}, {dtype}, particles={particles} ({POP * particles} rows per step): model alone x{ITERS}: "
               f"{model:7.1f} ms")
         for name, cfg in planners.items():
             ms = time_plan(make_planner(name, cfg, A, 0), cost, args.repeats)

@@ -40,6 +40,19 @@ from world_models.normalize import Standardizer, carry_over
 
 PROPAGATIONS = ("ts1", "tsinf", "mean")
 PLAN_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+"""CPU flags (Linux /proc/cpuinfo) of native bfloat16 matmuls; without them oneDNN emulates bf16, measured
+~23x slower than float32 per plan (AMD EPYC with AVX2, bench/RESULTS.md session 9)"""
+
+
+def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """True when the CPU has bfloat16 matmuls in hardware, or when its flags cannot be read (not Linux)."""
+    try:
+        with open(cpuinfo) as f:
+            words = set(f.read().split())
+    except OSError:
+        return True
+    return any(flag in words for flag in BF16_FLAGS)
 MAX_LOGVAR_INIT, MIN_LOGVAR_INIT = 0.5, -10.0
 """where the soft bounds of the standardised log-variance start (PETS' values)"""
 VAR_RESET_RATIO = 10.0
@@ -94,7 +107,8 @@ class EnsembleConfig:
     plan_dtype: str = "float32"
     """dtype of the hidden and output layers in no-grad prediction (planning): float32, or bfloat16, which
     runs ~1.5x faster at PETS size on CPUs with AMX/AVX512-BF16 at ~0.5% relative error in the predicted
-    delta; the first layer (raw inputs, folded standardisation) and the propagated state stay float32"""
+    delta (the mpc agents refuse it on CPUs without them); the first layer (raw inputs, folded
+    standardisation) and the propagated state stay float32"""
 
     def __post_init__(self) -> None:
         require_positive(self, "members", "elites", "hidden", "layers", "batch_size", "max_epochs", "patience")

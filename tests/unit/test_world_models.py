@@ -567,3 +567,24 @@ def test_kstep_errors_split_contact_windows_from_free_motion():
     reach = MLPModel(TASKS["FetchReach"], MLPConfig(max_epochs=2), seed=0)  # no object: no split
     reach.fit(dg.transitions(reach, dg.collect_random(TASKS["FetchReach"], 2, seed=0)))
     assert dg.kstep_errors(reach, dg.collect_random(TASKS["FetchReach"], 1, seed=1), 3).contact_goal_err is None
+
+
+def test_native_bf16_reads_the_cpu_flags(tmp_path):
+    from world_models.ensemble import native_bf16
+    amx, avx2 = tmp_path / "amx", tmp_path / "avx2"
+    amx.write_text("flags\t\t: fpu avx2 avx512f amx_bf16 amx_tile\n")
+    avx2.write_text("flags\t\t: fpu avx2 fma\n")
+    assert native_bf16(str(amx)) and not native_bf16(str(avx2))
+    assert native_bf16(str(tmp_path / "missing"))  # flags unreadable (not Linux): not refused
+
+
+def test_bfloat16_planning_is_refused_on_a_cpu_without_bf16_matmuls(tmp_path, monkeypatch):
+    import agents.mpc
+    from testbed.errors import UserError
+    from testbed.tasks import TASKS
+    monkeypatch.setattr(agents.mpc, "native_bf16", lambda: False)
+    with pytest.raises(UserError, match="plan_dtype=bfloat16 needs a CPU"):
+        agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
+    monkeypatch.setattr(agents.mpc, "native_bf16", lambda: True)
+    model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
+    assert model.cfg.plan_dtype == "bfloat16"
