@@ -11,6 +11,8 @@ records them and hands them over as obs["state"].
 
 from __future__ import annotations
 
+import dataclasses
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from typing import Any
@@ -40,8 +42,9 @@ def model_from_settings(name: str, settings: str, task: Task, seed: int) -> Any:
     spec = get_model(name)
     cfg = build(spec.config_cls, split_overrides(_settings(settings), {"m": spec.config_cls})["m"], f"model {name}")
     if getattr(cfg, "plan_dtype", "float32") == "bfloat16" and not native_bf16():
-        raise UserError("model_settings: plan_dtype=bfloat16 needs a CPU with bfloat16 matmuls (amx_bf16 or "
-                        "avx512_bf16); this one has neither and would plan ~20x slower; use plan_dtype=float32")
+        print("model_settings: plan_dtype=bfloat16 needs a CPU with bfloat16 matmuls (amx_bf16, avx512_bf16 or "
+              "bf16), which this one lacks (emulated: ~23x slower); planning in float32", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, plan_dtype="float32")
     return spec.make(task, cfg, seed)
 
 

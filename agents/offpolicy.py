@@ -257,7 +257,8 @@ class OffPolicyAgent:
                 torch.from_numpy(b.action).to(self.device), torch.from_numpy(b.reward).to(self.device))
 
     def td_target(self, x2: torch.Tensor, reward: torch.Tensor, discount: float | torch.Tensor) -> torch.Tensor:
-        """r + discount * V'(x2), clipped to the range the rewards allow. -> (N,)."""
+        """r + discount * V'(x2), clipped to the range the rewards allow; V' is the rule's next value plus its
+        entropy bonus, or with ibrl the start policy's plain value where the critics rate it higher. -> (N,)."""
         with torch.no_grad():
             q2, bonus = self.rule.next_value(self.nets, self.targets, x2, self.cfg)
             v2 = q2 + bonus

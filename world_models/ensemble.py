@@ -40,9 +40,16 @@ from world_models.normalize import Standardizer, carry_over
 
 PROPAGATIONS = ("ts1", "tsinf", "mean")
 PLAN_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-BF16_FLAGS = ("amx_bf16", "avx512_bf16")
-"""CPU flags (Linux /proc/cpuinfo) of native bfloat16 matmuls; without them oneDNN emulates bf16, measured
-~23x slower than float32 per plan (AMD EPYC with AVX2, bench/RESULTS.md session 9)"""
+BF16_FLAGS = ("amx_bf16", "avx512_bf16", "bf16")
+"""CPU flags (Linux /proc/cpuinfo; bf16: aarch64's) of native bfloat16 matmuls; without them oneDNN emulates
+bf16, measured ~23x slower than float32 per plan (AMD EPYC with AVX2, bench/RESULTS.md session 9)"""
+
+MAX_LOGVAR_INIT, MIN_LOGVAR_INIT = 0.5, -10.0
+"""where the soft bounds of the standardised log-variance start (PETS' values)"""
+VAR_RESET_RATIO = 10.0
+"""a refit of the standardisers that moves a delta's std by more than this factor resets its variance head"""
+_ACT = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
+_ACT_INPLACE = {"silu": lambda x: F.silu(x, inplace=True), "relu": torch.relu_, "tanh": torch.tanh_}
 
 
 def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
@@ -53,12 +60,6 @@ def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     except OSError:
         return True
     return any(flag in words for flag in BF16_FLAGS)
-MAX_LOGVAR_INIT, MIN_LOGVAR_INIT = 0.5, -10.0
-"""where the soft bounds of the standardised log-variance start (PETS' values)"""
-VAR_RESET_RATIO = 10.0
-"""a refit of the standardisers that moves a delta's std by more than this factor resets its variance head"""
-_ACT = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
-_ACT_INPLACE = {"silu": lambda x: F.silu(x, inplace=True), "relu": torch.relu_, "tanh": torch.tanh_}
 
 
 @dataclass(frozen=True)

@@ -100,3 +100,14 @@ def test_mpc_value_ramps_the_critic_in(tmp_path):
     assert scales == [0.0, 1.0, 2.0]
     with pytest.raises((UserError, ValueError), match="value_ramp"):
         resolve("FetchReach", "mpc_value", 0, ["value_ramp=-1"], Budget(epochs=1), tmp_path / "s")
+
+
+def test_bfloat16_planning_falls_back_to_float32_on_a_cpu_without_bf16_matmuls(monkeypatch, capsys):
+    import agents.mpc
+    from testbed.tasks import TASKS
+    monkeypatch.setattr(agents.mpc, "native_bf16", lambda: False)
+    model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
+    assert model.cfg.plan_dtype == "float32" and "planning in float32" in capsys.readouterr().err
+    monkeypatch.setattr(agents.mpc, "native_bf16", lambda: True)
+    model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
+    assert model.cfg.plan_dtype == "bfloat16"

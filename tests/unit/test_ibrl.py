@@ -70,3 +70,5 @@ def test_ibrl_with_sac_picks_by_plain_values_and_adds_the_bonus_only_to_the_acto
     assert 0 < int(take.sum()) < 256  # both policies win somewhere
     expected = r + 0.98 * torch.where(take, q_start, q2 + bonus)
     torch.testing.assert_close(y, expected.clamp(*agent.target_range))
+    soft_vs_plain = (r + 0.98 * torch.maximum(q2 + bonus, q_start)).clamp(*agent.target_range)
+    assert not torch.allclose(y, soft_vs_plain)  # the old rule (soft value against plain) differs here

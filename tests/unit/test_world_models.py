@@ -577,14 +577,3 @@ def test_native_bf16_reads_the_cpu_flags(tmp_path):
     assert native_bf16(str(amx)) and not native_bf16(str(avx2))
     assert native_bf16(str(tmp_path / "missing"))  # flags unreadable (not Linux): not refused
 
-
-def test_bfloat16_planning_is_refused_on_a_cpu_without_bf16_matmuls(tmp_path, monkeypatch):
-    import agents.mpc
-    from testbed.errors import UserError
-    from testbed.tasks import TASKS
-    monkeypatch.setattr(agents.mpc, "native_bf16", lambda: False)
-    with pytest.raises(UserError, match="plan_dtype=bfloat16 needs a CPU"):
-        agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
-    monkeypatch.setattr(agents.mpc, "native_bf16", lambda: True)
-    model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
-    assert model.cfg.plan_dtype == "bfloat16"
