@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
+import agents.mpc
 from agents.offpolicy import OffPolicyAgent
 from testbed.collect import Collector
 from testbed.errors import UserError
+from testbed.tasks import TASKS
 from testbed.train import make_agent, resolve, train
 from testbed.types import Budget
 from world_models.common import NotFittedError
@@ -103,8 +105,6 @@ def test_mpc_value_ramps_the_critic_in(tmp_path):
 
 
 def test_bfloat16_planning_falls_back_to_float32_on_a_cpu_without_bf16_matmuls(monkeypatch, capsys):
-    import agents.mpc
-    from testbed.tasks import TASKS
     monkeypatch.setattr(agents.mpc, "native_bf16", lambda: False)
     model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
     assert model.cfg.plan_dtype == "float32" and "planning in float32" in capsys.readouterr().err

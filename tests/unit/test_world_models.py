@@ -576,4 +576,3 @@ def test_native_bf16_reads_the_cpu_flags(tmp_path):
     avx2.write_text("flags\t\t: fpu avx2 fma\n")
     assert native_bf16(str(amx)) and not native_bf16(str(avx2))
     assert native_bf16(str(tmp_path / "missing"))  # flags unreadable (not Linux): not refused
-
