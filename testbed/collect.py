@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from testbed.fastenv import speed_up
+from testbed.grasp import grasp
 from testbed.tasks import Task, make_gym_env
 from testbed.types import Episodes, Obs, Starts
 
@@ -48,6 +49,7 @@ class _Shared:
             "state": (n, n_state),
             "start_on": (n,),
             "start_goal": (n, task.goal_dim),
+            "grasp_on": (n,),
         }
         if raw is None:
             make = ctx.RawArray if ctx is not None else (lambda _t, size: bytearray(8 * size))
@@ -83,7 +85,8 @@ class _EnvGroup:
 
     def reset(self, seeds: np.ndarray) -> None:
         """Reset every env from its seed; where start_on is set, then restore the state in the state buffer
-        and pursue the goal in start_goal (a reset to a demo state)."""
+        and pursue the goal in start_goal (a reset to a demo state); else where grasp_on is set, put the
+        object in the closed gripper (testbed/grasp.py)."""
         for j, env in enumerate(self.envs):
             i = self.lo + j
             obs, _ = env.reset(seed=int(seeds[i]))
@@ -93,6 +96,8 @@ class _EnvGroup:
                 mujoco.mj_forward(env.model, env.data)
                 env.goal = self.a["start_goal"][i].copy()
                 obs = env._get_obs()
+            elif self.a["grasp_on"][i]:
+                obs = grasp(env)
             self._write(i, obs)
 
     def step(self) -> None:
@@ -150,12 +155,18 @@ class Collector:
     Every episode is reset with a seed drawn from the collector's own generators (one stream for
     training episodes, one for test episodes), so runs are reproducible and episodes replayable.
     With record_states, episodes also carry the simulator state of every step (for demonstrations).
+    With grasp_starts=p, each training episode starts with the object in the gripper with probability p
+    (drawn from the training stream after its seeds; test episodes never).
     """
 
     def __init__(self, task: Task, n_envs: int = 2, n_workers: int = 2, seed: int = 0,
-                 record_states: bool = False) -> None:
+                 record_states: bool = False, grasp_starts: float = 0.0) -> None:
         if n_envs < 1:
             raise ValueError("n_envs must be >= 1")
+        if grasp_starts and not task.grasps:
+            raise ValueError(f"grasp_starts needs a task whose gripper grasps (FetchPickAndPlace); {task.name}'s "
+                             "gripper is blocked")
+        self.grasp_starts = grasp_starts
         self.task, self.n_envs = task, n_envs
         self.n_workers = min(n_workers, n_envs)
         self.env_steps = 0
@@ -221,6 +232,10 @@ class Collector:
             on[:] = starts.on
             self.shared.arrays["state"][starts.on] = starts.states[starts.on]
             self.shared.arrays["start_goal"][starts.on] = starts.goals[starts.on]
+        grasp_on = self.shared.arrays["grasp_on"]
+        grasp_on[:] = 0.0
+        if stream == "train" and self.grasp_starts:
+            grasp_on[:] = self.rngs["train"].random(b) < self.grasp_starts
         self._call("reset", seeds)
         obs = np.zeros((b, t_max + 1, task.obs_dim), np.float32)
         ach = np.zeros((b, t_max + 1, task.goal_dim), np.float32)

@@ -41,6 +41,9 @@ class TrainConfig:
     device: str = "auto"
     """where the agent's networks and updates run: cpu, cuda, or auto (cuda when present and the agent
     can use it). Replay sampling and envs stay on the CPU"""
+    grasp_starts: float = 0.0
+    """fraction of training episodes that start with the object held in the closed gripper (PickAndPlace
+    only; the HER paper's aid for lifting, testbed/grasp.py); test episodes always start from plain resets"""
     tensorboard: bool = False
     """also write every metrics.csv column as TensorBoard scalars (x: env steps) into run_dir/tb
     (pip install -e ".[tensorboard]"); `tensorboard --logdir runs/` then shows runs side by side"""
@@ -48,6 +51,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0:
             raise ValueError("n_envs and n_test must be >= 1, n_workers and torch_threads >= 0")
+        if not 0.0 <= self.grasp_starts <= 1.0:
+            raise ValueError(f"grasp_starts is a fraction of training episodes in [0, 1], got {self.grasp_starts}")
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if self.tensorboard and importlib.util.find_spec("tensorboard") is None:
@@ -137,8 +142,11 @@ def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], bu
     choice, overrides = settings_mod.split_choice(overrides)
     shipped = settings_mod.as_overrides(settings_mod.pick(spec.settings_file, task.name, choice))
     parts = split_overrides(shipped + overrides, {"train": TrainConfig, "agent": spec.config_cls})
-    return Run(task, spec, seed, build(TrainConfig, parts["train"], "train"),
-               build(spec.config_cls, parts["agent"], agent_name), budget, run_dir,
+    train_cfg = build(TrainConfig, parts["train"], "train")
+    if train_cfg.grasp_starts and not task.grasps:
+        raise UserError(f"grasp_starts needs a task whose gripper grasps (FetchPickAndPlace); {task.name}'s "
+                        "gripper is blocked or absent")
+    return Run(task, spec, seed, train_cfg, build(spec.config_cls, parts["agent"], agent_name), budget, run_dir,
                settings=choice, settings_applied=tuple(shipped))
 
 
@@ -234,7 +242,7 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
         else:
             runs.write_config(run.run_dir, run.config())
         collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed,
-                              record_states=run.spec.needs_states)
+                              record_states=run.spec.needs_states, grasp_starts=run.train_cfg.grasp_starts)
         try:
             return _epochs(run, agent, collector, checkpoint, on_epoch)
         finally:

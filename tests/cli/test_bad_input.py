@@ -31,6 +31,8 @@ def _assert_clean_error(res, *needles):
         (["train", "--task", "FetchPush", "--agent", "ddpg_her", "--until", "0"], ["--until", "(0, 1]"]),
         (["train", "--task", "FetchPush", "--agent", "ddpg_her", "--until", "nan"], ["--until", "(0, 1]"]),
         (["train", "--task", "FetchPush", "--agent", "ddpg_her", "--until", "most"], ["until"]),
+        (["train", "--task", "FetchPush", "--agent", "ddpg_her", "grasp_starts=0.5"], ["grasp_starts", "PickAndPlace"]),
+        (["train", "--task", "FetchPickAndPlace", "--agent", "ddpg_her", "grasp_starts=2"], ["grasp_starts", "[0, 1]"]),
         (["train", "--task", "dmc:cartpole-swingup", "--agent", "ddpg_her"], ["cannot serve task"]),
         (["train", "--task", "dmc:cartpole-swingup", "--agent", "ppo"], ["cannot serve task"]),
         (["compare", "--preset", "huge"], ["unknown preset", "quick"]),
