@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from testbed.fastenv import speed_up
-from testbed.grasp import grasp
+from testbed.grasp import check_task, grasp
 from testbed.tasks import Task, make_gym_env
 from testbed.types import Episodes, Obs, Starts
 
@@ -163,9 +163,7 @@ class Collector:
                  record_states: bool = False, grasp_starts: float = 0.0) -> None:
         if n_envs < 1:
             raise ValueError("n_envs must be >= 1")
-        if grasp_starts and not task.grasps:
-            raise ValueError(f"grasp_starts needs a task whose gripper grasps (FetchPickAndPlace); {task.name}'s "
-                             "gripper is blocked")
+        check_task(task, grasp_starts)
         self.grasp_starts = grasp_starts
         self.task, self.n_envs = task, n_envs
         self.n_workers = min(n_workers, n_envs)

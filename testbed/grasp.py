@@ -15,8 +15,17 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from testbed.tasks import Task
+
 OBJECT_JOINT, OBJECT_GEOM, GRIP_SITE = "object0:joint", "object0", "robot0:grip"
 FINGER_JOINTS = ("robot0:r_gripper_finger_joint", "robot0:l_gripper_finger_joint")
+
+
+def check_task(task: Task, share: float) -> None:
+    """ValueError when a share of grasped starts is asked of a task whose gripper cannot grasp."""
+    if share and not task.grasps:
+        raise ValueError(f"grasp_starts needs a task whose gripper grasps (FetchPickAndPlace); {task.name}'s "
+                         "gripper is blocked or absent")
 
 
 def _qpos_adr(model: Any, joint: str) -> int:

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from testbed import runs
+from testbed import grasp, runs
 from testbed import settings as settings_mod
 from testbed.collect import Collector
 from testbed.config import build, split_overrides, to_dict
@@ -143,9 +143,10 @@ def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], bu
     shipped = settings_mod.as_overrides(settings_mod.pick(spec.settings_file, task.name, choice))
     parts = split_overrides(shipped + overrides, {"train": TrainConfig, "agent": spec.config_cls})
     train_cfg = build(TrainConfig, parts["train"], "train")
-    if train_cfg.grasp_starts and not task.grasps:
-        raise UserError(f"grasp_starts needs a task whose gripper grasps (FetchPickAndPlace); {task.name}'s "
-                        "gripper is blocked or absent")
+    try:
+        grasp.check_task(task, train_cfg.grasp_starts)  # refused before the run folder is written
+    except ValueError as e:
+        raise UserError(str(e)) from None
     return Run(task, spec, seed, train_cfg, build(spec.config_cls, parts["agent"], agent_name), budget, run_dir,
                settings=choice, settings_applied=tuple(shipped))
 
