@@ -12,7 +12,7 @@ from experiments import stats
 from experiments.grid import cell_dir, cells
 from experiments.presets import Preset
 from testbed.registry import get_agent
-from testbed.runs import read_metrics
+from testbed.runs import read_config, read_metrics
 from testbed.tasks import TASKS
 from testbed.types import Budget
 
@@ -142,10 +142,28 @@ def write_markdown(preset: Preset, report_dir: Path, results: list[dict]) -> Non
             lines.append(f"| {task} | {agent} | {final.mean():.2f} ± {final.std():.2f} | {steps} | "
                          f"{len(hits)}/{len(rs)} | {np.mean([r['wall_s'] for r in rs]):.0f} |")
     lines += _stats_section(preset, results)
+    lines += _aids(preset, report_dir)
     lines += ["", "![test success against env steps: IQM over seeds, shaded 95% interval](success.png)", "",
               "![performance profile of final test success over all tasks](profiles.png)", "",
               "Files: `results.csv` (one row per run), `runs/<task>__<agent>__<seed>/metrics.csv` (one row per epoch)."]
     (report_dir / "report.md").write_text("\n".join(lines) + "\n")
+
+
+def _aids(preset: Preset, report_dir: Path) -> list[str]:
+    """A line naming the cells whose training episodes partly started with the object grasped
+    (`grasp_starts`): their test episodes are like every other cell's, their training starts are not."""
+    aided = {}
+    for task, agent, seed in cells(preset):
+        run_dir = cell_dir(report_dir, task, agent, seed)
+        if (run_dir / "config.json").exists():
+            share = read_config(run_dir).get("train", {}).get("grasp_starts", 0.0)
+            if share:
+                aided[(task, agent)] = share
+    if not aided:
+        return []
+    named = ", ".join(f"{agent} on {task} (grasp_starts={share:g})" for (task, agent), share in sorted(aided.items()))
+    return ["", f"Training aid: {named} started that share of its training episodes with the object held in the "
+            "gripper (testbed/grasp.py); test episodes start from plain resets in every cell."]
 
 
 def _fmt(r: dict, key: str, digits: int = 2) -> str:

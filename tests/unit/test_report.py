@@ -81,3 +81,15 @@ def test_runs_stopped_by_until_hold_their_success_in_the_curves(tmp_path):
 def test_a_bad_until_is_one_line(until):
     with pytest.raises(UserError, match="until is a test success rate"):
         make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "epochs": 1, "until": until})
+
+
+def test_report_names_cells_trained_with_grasped_starts(tmp_path):
+    grid = make_grid("t", {"tasks": ["FetchPickAndPlace"], "agents": ["ddpg_her", "her_bc"], "seeds": [0],
+                           "epochs": 2})
+    for agent, share in (("ddpg_her", 0.5), ("her_bc", 0.0)):
+        run_dir = cell_dir(tmp_path, "FetchPickAndPlace", agent, 0)
+        _fake_run(run_dir, [0.5, 1.0])
+        runs.write_config(run_dir, {"task": "FetchPickAndPlace", "agent": agent, "train": {"grasp_starts": share}})
+    write_report(grid, tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    assert "Training aid: ddpg_her on FetchPickAndPlace (grasp_starts=0.5)" in md and "her_bc on" not in md
