@@ -4,7 +4,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
-from experiments.estimate import cell_steps, cpu_hours, met_until, print_estimate, steps_done
+from experiments.estimate import hours_left, print_estimate
 from experiments.grid import cell_dir, cells, check_cells, collect_demos, prepare, run_grid
 from experiments.presets import PRESETS, Preset, load_grid, make_grid
 from experiments.progress import GridProgress
@@ -72,9 +72,7 @@ def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | 
     where += " on a local Ray instance" if backend == "ray" and not address else ""
     console.print(f"compare {chosen.name}: {len(todo)} runs, {where}, into {report_dir}")
     # what is left of each cell, so a resumed grid's ETA does not count the finished work as fast progress
-    weights = {(t, a, s): 0.0 if met_until(chosen, cell_dir(report_dir, t, a, s)) else
-               cpu_hours(max(0, cell_steps(chosen, t, a, s) - steps_done(cell_dir(report_dir, t, a, s))), t, a)
-               for t, a, s in todo}
+    weights = {(t, a, s): hours_left(chosen, t, a, s, cell_dir(report_dir, t, a, s)) for t, a, s in todo}
     progress = GridProgress(len(todo), console.print, weights=weights)
     if backend == "ray":
         from experiments.ray_grid import run_grid_ray

@@ -38,16 +38,14 @@ def _rows(run_dir: Path) -> list[dict[str, Any]]:
         return []
 
 
-def met_until(preset: Preset, run_dir: Path) -> bool:
-    """Whether a run folder already holds an epoch at the preset's `until` (the cell has nothing left)."""
-    until = preset.until
-    return until is not None and any(r.get("test_success_rate", 0.0) >= until for r in _rows(run_dir))
-
-
-def steps_done(run_dir: Path) -> int:
-    """The env steps a run folder's metrics.csv has reached (0 when there is none yet, or it cannot be read)."""
+def hours_left(preset: Preset, task: str, agent: str, seed: int, run_dir: Path) -> float:
+    """CPU-hours a cell has left: none once its folder holds an epoch at the preset's `until`, else its
+    measured rate times the env steps its metrics.csv has not reached yet (all of them when there is none)."""
     rows = _rows(run_dir)
-    return int(rows[-1].get("env_steps", 0)) if rows else 0
+    if preset.until is not None and any(r.get("test_success_rate", 0.0) >= preset.until for r in rows):
+        return 0.0
+    done = int(rows[-1].get("env_steps", 0)) if rows else 0
+    return cpu_hours(max(0, cell_steps(preset, task, agent, seed) - done), task, agent)
 
 
 def cpu_hours(steps: int, task: str, agent: str) -> float:

@@ -32,3 +32,22 @@ def test_agent_overrides_apply_to_their_agents_only():
 def test_the_mission_presets_have_three_seeds(name):
     """The presets that answer the mission's questions report statistics over seeds: at least 3 each."""
     assert len(PRESETS[name].seeds) >= 3
+
+
+def test_a_cells_hours_left_count_only_the_env_steps_its_folder_has_not_reached(tmp_path):
+    """The resumed grid's ETA weights: all of a fresh cell, the unfinished part of a half-done one, none of a
+    cell already at the preset's `until`."""
+    from dataclasses import replace
+
+    from experiments.estimate import cpu_hours, hours_left
+    from testbed import runs
+
+    preset = replace(PRESETS["families"], steps=20_000, until=0.9)
+    task, agent = "FetchReach", "ddpg_her"
+    full = hours_left(preset, task, agent, 0, tmp_path / "absent")
+    assert full == pytest.approx(cpu_hours(20_000, task, agent)) and full > 0
+    runs.write_metrics(tmp_path, [{"epoch": 0, "env_steps": 5_000, "test_success_rate": 0.4}])
+    assert hours_left(preset, task, agent, 0, tmp_path) == pytest.approx(0.75 * full)
+    runs.write_metrics(tmp_path, [{"epoch": 0, "env_steps": 5_000, "test_success_rate": 0.95}])
+    assert hours_left(preset, task, agent, 0, tmp_path) == 0.0
+    assert hours_left(replace(preset, until=None), task, agent, 0, tmp_path) == pytest.approx(0.75 * full)
