@@ -73,14 +73,14 @@ def test_agents_command_shows_a_tasks_values():
 def test_ddpg_her_ships_tuned_multi_worker_settings_but_not_for_reach():
     push = resolve("FetchPush", "ddpg_her", 0, [], Budget(epochs=1), Path("unused"))
     assert push.settings == "tuned" and push.agent_cfg.workers == 2 and push.train_cfg.n_test == 20
-    assert (push.agent_cfg.n_step, push.agent_cfg.replay_priority) == (3, "energy")
+    assert (push.agent_cfg.n_step, push.agent_cfg.replay_priority, push.agent_cfg.init) == (3, "energy", "xavier")
     assert push.train_cfg.grasp_starts == 0.0  # grasped starts only where the gripper grasps
     pick = resolve("FetchPickAndPlace", "ddpg_her", 0, [], Budget(epochs=1), Path("unused"))
-    assert pick.train_cfg.grasp_starts == 0.5 and pick.agent_cfg.n_step == 3
+    assert pick.train_cfg.grasp_starts == 0.5 and pick.agent_cfg.n_step == 3 and pick.agent_cfg.init == "torch"
     assert resolve("FetchPickAndPlace", "ddpg_her", 0, ["grasp_starts=0"], Budget(epochs=1),
                    Path("unused")).train_cfg.grasp_starts == 0.0  # the command line wins
     hand = resolve("HandManipulateBlockRotateZ", "ddpg_her", 0, [], Budget(epochs=1), Path("unused")).agent_cfg
-    assert (hand.workers, hand.n_step, hand.replay_priority) == (2, 1, "uniform")
+    assert (hand.workers, hand.n_step, hand.replay_priority, hand.init) == (2, 1, "uniform", "torch")
     reach = resolve("FetchReach", "ddpg_her", 0, [], Budget(epochs=1), Path("unused"))
     assert reach.agent_cfg == OffPolicyConfig() and reach.settings_applied == ()
 
