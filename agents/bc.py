@@ -100,17 +100,25 @@ class BCAgent:
         self.seed = seed
         self.epoch, self.best_val, self.bad_epochs = 0, float("inf"), 0
         self.best_state: dict[str, Any] | None = None
+        self.device = torch.device("cpu")
         self.data = self._load()  # a missing or mismatched dataset fails here, before any training
 
+    def to_device(self, device: str) -> None:
+        """Put the policy, the demos and the updates on `device` (testbed.train.place decides which); the
+        random draws stay on the CPU generator."""
+        self.device = torch.device(device)
+        self.policy.to(self.device)
+        self.data = tuple(t.to(self.device) for t in self.data)
+
     def _x(self, obs: np.ndarray, goal: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], -1))
+        return torch.from_numpy(np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], -1)).to(self.device)
 
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
         with torch.no_grad():
             mu, log_std = self.policy(self._x(obs["observation"], obs["desired_goal"]))
             if explore and self.policy.gaussian:
-                mu = mu + log_std.exp() * torch.randn(mu.shape, generator=self.gen)
-        return mu.numpy()
+                mu = mu + log_std.exp() * torch.randn(mu.shape, generator=self.gen).to(self.device)
+        return mu.cpu().numpy()
 
     def _load(self) -> tuple[torch.Tensor, ...]:
         """(x_train, a_train, x_val, a_val) from the dataset; fits the normalisers on the training part."""
@@ -125,7 +133,7 @@ class BCAgent:
         def flat(idx: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
             obs = eps.obs[idx, :-1].reshape(-1, self.task.obs_dim)
             x = self._x(obs, eps.desired[idx].reshape(-1, self.task.goal_dim))
-            return x, torch.from_numpy(eps.actions[idx].reshape(-1, self.task.act_dim))
+            return x, torch.from_numpy(eps.actions[idx].reshape(-1, self.task.act_dim)).to(x.device)
 
         return (*flat(train), *flat(val if n_val else train))
 
@@ -135,7 +143,7 @@ class BCAgent:
         while not (budget.epochs is not None and self.epoch >= budget.epochs) and self.bad_epochs < self.cfg.patience:
             losses = []
             for _ in range(self.cfg.passes):
-                for idx in torch.randperm(x.shape[0], generator=self.gen).split(self.cfg.batch_size):
+                for idx in torch.randperm(x.shape[0], generator=self.gen).to(self.device).split(self.cfg.batch_size):
                     loss = self.policy.loss(x[idx], a[idx])
                     self.opt.zero_grad(set_to_none=True)
                     loss.backward()

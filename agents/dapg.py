@@ -121,6 +121,7 @@ class DAPGAgent:
         self.vf_opt = torch.optim.Adam(self.net.v.parameters(), lr=cfg.vf_lr)
         self.gen = torch.Generator().manual_seed(seed)
         self.epoch, self.npg_steps, self.pretrained = 0, 0, False
+        self.device = torch.device("cpu")
         # a missing or mismatched dataset fails here, before any training; the normalisers are fitted on it
         eps = ds.to_episodes(ds.load(cfg.demos), task)
         self.obs_norm.update(eps.obs[:, :-1])
@@ -128,9 +129,16 @@ class DAPGAgent:
         self.demo_x = self._x(eps.obs[:, :-1].reshape(-1, task.obs_dim), eps.desired.reshape(-1, task.goal_dim))
         self.demo_a = torch.from_numpy(eps.actions.reshape(-1, task.act_dim))  # (M, A)
 
+    def to_device(self, device: str) -> None:
+        """Put the network, the demos and the updates on `device` (testbed.train.place decides which); the
+        random draws stay on the CPU generator."""
+        self.device = torch.device(device)
+        self.net.to(self.device)
+        self.demo_x, self.demo_a = self.demo_x.to(self.device), self.demo_a.to(self.device)
+
     def _x(self, obs: np.ndarray, goal: np.ndarray) -> torch.Tensor:
         """(B, D+G) normalised input of obs (B, D) and goals (B, G)."""
-        return torch.from_numpy(np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], -1))
+        return torch.from_numpy(np.concatenate([self.obs_norm(obs), self.goal_norm(goal)], -1)).to(self.device)
 
     def _inputs(self, obs: Obs) -> torch.Tensor:
         return self._x(obs["observation"], obs["desired_goal"])
@@ -138,8 +146,11 @@ class DAPGAgent:
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
         with torch.no_grad():
             d = self.net.dist(self._inputs(obs))
-            a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen) if explore else d.mean
-        return a.numpy()
+            if explore:
+                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen).to(self.device)
+            else:
+                a = d.mean
+        return a.cpu().numpy()
 
     def _pretrain(self) -> float:
         """Behaviour cloning of the policy mean on the demos (MSE); the mean loss of the last pass."""
@@ -147,7 +158,7 @@ class DAPGAgent:
         losses = [float("nan")]
         for _ in range(self.cfg.bc_epochs):
             losses = []
-            for idx in torch.randperm(len(self.demo_a), generator=self.gen).split(self.cfg.bc_batch):
+            for idx in torch.randperm(len(self.demo_a), generator=self.gen).to(self.device).split(self.cfg.bc_batch):
                 loss = ((self.net.dist(self.demo_x[idx]).mean - self.demo_a[idx]) ** 2).sum(-1).mean()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -169,7 +180,7 @@ class DAPGAgent:
         demo_w = cfg.lam0 * cfg.lam1**self.npg_steps * adv.max().item()
         all_x = torch.cat([x, self.demo_x]) if demo_w > 0 else x
         all_a = torch.cat([a, self.demo_a]) if demo_w > 0 else a
-        all_adv = torch.cat([adv, torch.full((len(self.demo_a),), demo_w)]) if demo_w > 0 else adv
+        all_adv = torch.cat([adv, torch.full_like(self.demo_a[:, 0], demo_w)]) if demo_w > 0 else adv
         with torch.no_grad():
             old = self.net.dist(x)
             old_all_logp = self.net.dist(all_x).log_prob(all_a).sum(-1)
@@ -202,7 +213,7 @@ class DAPGAgent:
         losses = [float("nan")]
         for _ in range(self.cfg.vf_epochs):
             losses = []
-            for idx in torch.randperm(len(ret), generator=self.gen).split(self.cfg.vf_batch):
+            for idx in torch.randperm(len(ret), generator=self.gen).to(self.device).split(self.cfg.vf_batch):
                 loss = ((self.net.value(x[idx]) - ret[idx]) ** 2).mean()
                 self.vf_opt.zero_grad(set_to_none=True)
                 loss.backward()

@@ -130,6 +130,15 @@ class MPCAgent:
         self.epoch = 0
         self._t = 0  # steps into the current rollout: planners restart with every episode
 
+    @property
+    def movable(self) -> bool:
+        """Whether the world model can fit and step on another device (mlp, ensemble; gp and mujoco: no)."""
+        return hasattr(self.model, "to_device")
+
+    def to_device(self, device: str) -> None:
+        """The world model's fits and rollouts on `device`; the planners sample on the CPU."""
+        self.model.to_device(device)
+
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
         b = obs["desired_goal"].shape[0]
         episode_start = self._t % self.task.horizon == 0

@@ -120,6 +120,11 @@ class MPCValueAgent(OffPolicyAgent):
         self._t = 0  # steps into the current rollout: planners restart with every episode
         self.seed = seed
 
+    def to_device(self, device: str) -> None:
+        """The actor-critic's networks and the world model on `device`; replay, plans and normalisers on the CPU."""
+        super().to_device(device)
+        self.model.to_device(device)
+
     # acting -----------------------------------------------------------------------------------
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
         """Planned actions (with exploration while exploring); the actor's before the first fit, and in

@@ -123,24 +123,25 @@ def sample_rollouts(collector: Collector, net: ActorCritic, inputs: Callable[[Ob
             x = inputs(o)
             with torch.no_grad(), one_thread():
                 d = net.dist(x)
-                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
+                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen).to(x.device)
             x_ep.append(x)
             a_ep.append(a)
-            return a.numpy()
+            return a.cpu().numpy()
 
         ep = collector.rollout(policy)
         x_ep.append(inputs({"observation": ep.obs[:, -1], "desired_goal": ep.desired[:, -1]}))
         xs.append(torch.stack(x_ep, 1))  # (B, T+1, X)
         raw.append(torch.stack(a_ep, 1))  # (B, T, A)
         eps.append(ep)
-    r = torch.from_numpy(np.concatenate([e.rewards for e in eps]))
-    return OnPolicyBatch(torch.cat(xs), torch.cat(raw), r, eps)
+    x = torch.cat(xs)
+    r = torch.from_numpy(np.concatenate([e.rewards for e in eps])).to(x.device)
+    return OnPolicyBatch(x, torch.cat(raw), r, eps)
 
 
 def gae(r: torch.Tensor, v: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
     """GAE advantages (N, T) of episodes truncated at T (no terminals): r (N, T), v (N, T+1), V(s_T) bootstraps."""
     adv = torch.zeros_like(r)
-    running = torch.zeros(r.shape[0])
+    running = torch.zeros_like(r[:, 0])
     for t in reversed(range(r.shape[1])):
         delta = r[:, t] + gamma * v[:, t + 1] - v[:, t]
         running = delta + gamma * lam * running
@@ -160,18 +161,28 @@ class PPOAgent:
         self.rng = np.random.default_rng([seed, 11])
         self.epoch = 0
         self.norm_frozen = False  # after --init-from with init_norm=keep
+        self.device = torch.device("cpu")
+
+    def to_device(self, device: str) -> None:
+        """Put the network and its updates on `device` (testbed.train.place decides which); the random
+        draws stay on the CPU generator, so a seed gives the same draws on every device."""
+        self.device = torch.device(device)
+        self.net.to(self.device)
 
     def _inputs(self, obs: Obs) -> torch.Tensor:
         """(B, D+G) normalised input."""
         return torch.from_numpy(
             np.concatenate([self.obs_norm(obs["observation"]), self.goal_norm(obs["desired_goal"])], -1)
-        )
+        ).to(self.device)
 
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
         with torch.no_grad(), one_thread():
             d = self.net.dist(self._inputs(obs))
-            a = d.mean if not explore else d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)
-        return a.numpy()
+            if explore:
+                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen).to(self.device)
+            else:
+                a = d.mean
+        return a.cpu().numpy()
 
     def _collect(self, collector: Collector) -> tuple[dict[str, torch.Tensor], list[Any]]:
         """Rollouts with the inputs and raw actions the policy used. Tensors are (N, ...) flattened."""
@@ -191,7 +202,7 @@ class PPOAgent:
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "approx_kl": 0.0}
         steps = 0
         for _ in range(cfg.update_epochs):
-            for idx in torch.randperm(n, generator=self.gen).split(cfg.minibatch):
+            for idx in torch.randperm(n, generator=self.gen).to(self.device).split(cfg.minibatch):
                 d = self.net.dist(data["x"][idx])
                 logp = d.log_prob(data["a"][idx]).sum(-1)
                 ratio = (logp - data["logp"][idx]).exp()

@@ -65,17 +65,29 @@ class TrainConfig:
 DEVICES = ("auto", "cpu", "cuda")
 
 
+def movable(agent: Any) -> bool:
+    """Whether an agent can put its networks on another device: a `to_device` method, unless its `movable`
+    says no (an mpc agent on the gp or mujoco model)."""
+    return hasattr(agent, "to_device") and getattr(agent, "movable", True)
+
+
+def choose_device(requested: str, agent_name: str, can_move: bool, cuda: bool) -> str:
+    """The device a run uses: `requested` (auto, cpu, cuda) for an agent that can move or not, on a
+    machine with CUDA or not. auto picks cuda where both hold; cuda for an agent that cannot move is bad
+    input (a machine without CUDA is refused earlier, by TrainConfig)."""
+    if requested == "auto":
+        return "cuda" if cuda and can_move else "cpu"
+    if requested == "cuda" and not can_move:
+        raise UserError(f"agent {agent_name!r} runs on the CPU only (as do the gp and mujoco models and pilco); "
+                        "use device=cpu or device=auto")
+    return requested
+
+
 def place(agent: Any, run: Run) -> Any:
-    """Move the agent to the run's device: one decision, made here. device=cuda on an agent without
-    `to_device` is bad input; auto falls back to the CPU for such an agent."""
-    device = run.train_cfg.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() and hasattr(agent, "to_device") else "cpu"
-    if device == "cpu":
-        return agent
-    if not hasattr(agent, "to_device"):
-        raise UserError(f"agent {run.spec.name!r} runs on the CPU only; use device=cpu or device=auto")
-    agent.to_device(device)
+    """Move the agent to the run's device: one decision, made here (choose_device)."""
+    device = choose_device(run.train_cfg.device, run.spec.name, movable(agent), torch.cuda.is_available())
+    if device != "cpu":
+        agent.to_device(device)
     return agent
 
 

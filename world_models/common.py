@@ -56,12 +56,21 @@ def transition_arrays(data: Transitions, obs_dim: int, act_dim: int) -> tuple[Te
     return torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(nxt - obs, dtype=torch.float32)
 
 
-def model_inputs(obs: Tensor, action: Tensor, obs_dim: int, act_dim: int, dtype: torch.dtype) -> Tensor:
-    """concat(obs, clip(action, -1, 1)) as `dtype`. (B, D), (B, A) -> (B, D+A)."""
+CPU = torch.device("cpu")
+
+
+def model_device(model: object) -> torch.device:
+    """Where a world model's tensors live (`model.device`; the CPU for a model without one)."""
+    return getattr(model, "device", CPU)
+
+
+def model_inputs(obs: Tensor, action: Tensor, obs_dim: int, act_dim: int, dtype: torch.dtype,
+                 device: torch.device = CPU) -> Tensor:
+    """concat(obs, clip(action, -1, 1)) as `dtype` on `device`. (B, D), (B, A) -> (B, D+A)."""
     if obs.ndim != 2 or obs.shape[1] != obs_dim or action.shape != (obs.shape[0], act_dim):
         raise ValueError(f"step expects obs (B, {obs_dim}) and action (B, {act_dim}); "
                          f"got {tuple(obs.shape)} and {tuple(action.shape)}")
-    return torch.cat([obs.to(dtype), action.to(dtype).clamp(-1.0, 1.0)], dim=1)
+    return torch.cat([obs.to(device, dtype), action.to(device, dtype).clamp(-1.0, 1.0)], dim=1)
 
 
 def episode_transitions(obs: np.ndarray, actions: np.ndarray) -> Transitions:

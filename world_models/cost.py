@@ -22,6 +22,7 @@ from testbed.config import require_positive
 from testbed.protocols import TrajectoryCost, WorldModel
 from testbed.tasks import Task, make_gym_env
 from world_models import reward as R
+from world_models.common import model_device
 from world_models.rollout import rollout
 
 SHAPINGS = ("none", "dense", "reach")
@@ -128,13 +129,14 @@ def make_batched_cost(model: WorldModel, task: Task, obs: Any, goal: Any, partic
                       terminal: Callable[[Tensor, Tensor], Tensor] | None = None) -> BatchedCost:
     """make_cost for E planning problems at once, so the plans of E envs share one model rollout:
     starts `obs` (E, D), goals `goal` (E, G); the closure takes the sequences (P, H, A) and the problem
-    each belongs to, env (P,), and `terminal` takes the predicted obs (B, D) and their goals (B, G)."""
+    each belongs to, env (P,), and `terminal` takes the predicted obs (B, D) and their goals (B, G).
+    The rollout runs on the model's device; the costs come back on the CPU, where the planners sample."""
     cfg = CostConfig(particles, shaping, risk)  # validates
     R.require_goals(task)
     n_part = 1 if getattr(model, "deterministic", False) else cfg.particles
-    dtype = getattr(model, "dtype", torch.float32)
-    obs_t = torch.as_tensor(np.asarray(obs), dtype=dtype)
-    goal_t = torch.as_tensor(np.asarray(goal), dtype=dtype)
+    dtype, device = getattr(model, "dtype", torch.float32), model_device(model)
+    obs_t = torch.as_tensor(np.asarray(obs), dtype=dtype, device=device)
+    goal_t = torch.as_tensor(np.asarray(goal), dtype=dtype, device=device)
     if goal_t.ndim != 2 or goal_t.shape[1] != task.goal_dim or obs_t.shape[0] != goal_t.shape[0]:
         raise ValueError(f"goals must be (E, {task.goal_dim}) for {task.name}, one per start; got "
                          f"{tuple(goal_t.shape)} for {obs_t.shape[0]} starts")
@@ -144,8 +146,8 @@ def make_batched_cost(model: WorldModel, task: Task, obs: Any, goal: Any, partic
     @torch.no_grad()
     def cost(actions: Tensor, env: Tensor) -> Tensor:
         p = actions.shape[0]
-        acts = actions.to(dtype).repeat_interleave(n_part, dim=0)  # (P * particles, H, A)
-        rows = env.repeat_interleave(n_part)
+        acts = actions.to(device, dtype).repeat_interleave(n_part, dim=0)  # (P * particles, H, A)
+        rows = env.to(device).repeat_interleave(n_part)
         traj = rollout(model, obs_t[rows], acts, generator)
         ach = model.achieved(traj[:, 1:])  # (B, H, G)
         goals = goal_t[rows]
@@ -158,14 +160,14 @@ def make_batched_cost(model: WorldModel, task: Task, obs: Any, goal: Any, partic
             r = r - torch.linalg.vector_norm(grip - reach_target(task, ach, g, grip), dim=-1)
         h = r.shape[1]
         if gamma != 1.0:
-            r = r * gamma ** torch.arange(h, dtype=r.dtype)
+            r = r * gamma ** torch.arange(h, dtype=r.dtype, device=r.device)
         score = r.sum(1)
         if terminal is not None:
-            score = score + gamma**h * terminal(traj[:, -1], goals).to(score.dtype)
+            score = score + gamma**h * terminal(traj[:, -1], goals).to(score)
         out = -score.view(p, n_part).mean(1)
         if cfg.risk and n_part > 1:
             spread = ach.reshape(p, n_part, *ach.shape[1:]).std(1)  # (P, H, G)
             out = out + cfg.risk * torch.linalg.vector_norm(spread, dim=-1).sum(1)
-        return out.to(torch.float32)
+        return out.to("cpu", torch.float32)
 
     return cost

@@ -26,6 +26,7 @@ from testbed.config import require_positive
 from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
 from world_models.common import (
+    CPU,
     achieved_of,
     gripper_of,
     model_inputs,
@@ -177,6 +178,7 @@ class EnsembleModel:
         self.obs_dim, self.act_dim = task.obs_dim, task.act_dim
         self.rng = np.random.default_rng([seed, 37])
         self.generator = torch.Generator().manual_seed(seed)
+        self.device = CPU
         self._new_net()
         self.x_norm = Standardizer.identity(self.obs_dim + self.act_dim)
         self.y_norm = Standardizer.identity(self.obs_dim)
@@ -184,8 +186,18 @@ class EnsembleModel:
         self.fitted = False
         self._elite_params: tuple[list[Tensor], list[Tensor]] | None = None
 
+    def to_device(self, device: str | torch.device) -> None:
+        """Fit and step on `device`; the random draws (bootstraps, shuffles, sampled deltas) stay on the
+        CPU generator, so a seed draws the same on every device."""
+        self.device = torch.device(device)
+        self.net.to(self.device)
+        self.x_norm, self.y_norm = self.x_norm.to(self.device), self.y_norm.to(self.device)
+        self.elite_idx = self.elite_idx.to(self.device)
+        self._elite_params = None
+
     def _new_net(self) -> None:
-        self.net = EnsembleNet(self.cfg.members, self.obs_dim + self.act_dim, self.obs_dim, self.cfg, self.generator)
+        self.net = EnsembleNet(self.cfg.members, self.obs_dim + self.act_dim, self.obs_dim, self.cfg,
+                               self.generator).to(self.device)
 
     @property
     def deterministic(self) -> bool:
@@ -214,6 +226,7 @@ class EnsembleModel:
         if self.fitted and not cfg.warm_start:
             self._new_net()
             self.fitted = False
+        x, y = x.to(self.device), y.to(self.device)
         self.renormalise(x[tr], y[tr])
         xn, yn = self.x_norm(x), self.y_norm(y)
         n_tr = len(tr)
@@ -222,7 +235,7 @@ class EnsembleModel:
         x_tr, y_tr = xn[tr], yn[tr]
         x_va, y_va = (xn[va], yn[va]) if len(va) else (x_tr, y_tr)
         opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
-        best = torch.full((e,), float("inf"))
+        best = torch.full((e,), float("inf"), device=self.device)
         best_state = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
         bad, epochs, train_loss = 0, 0, 0.0
         for epochs in range(1, self._epoch_budget(n_tr) + 1):  # noqa: B007 - the count is reported
@@ -341,7 +354,7 @@ class EnsembleModel:
         """Every elite's Gaussian over the delta, in observation units: (B, D), (B, A) ->
         mean (n, B, D), var (n, B, D). Total predictive variance: var.mean(0) + mean.var(0)."""
         require_fitted(self.fitted, "EnsembleModel")
-        x = model_inputs(obs, action, self.obs_dim, self.act_dim, self.dtype)
+        x = model_inputs(obs, action, self.obs_dim, self.act_dim, self.dtype, self.device)
         grad = step_grad(obs, action)
         with torch.set_grad_enabled(grad):
             mean, log_std = self._forward_elites(x.expand(self.n_elites, -1, -1), grad)
@@ -352,25 +365,26 @@ class EnsembleModel:
         samples are drawn from `generator` (the model's own seeded one when None)."""
         require_fitted(self.fitted, "EnsembleModel")
         gen = generator if generator is not None else self.generator
-        x = model_inputs(obs, action, self.obs_dim, self.act_dim, self.dtype)
+        x = model_inputs(obs, action, self.obs_dim, self.act_dim, self.dtype, self.device)
+        obs = obs.to(self.device, self.dtype)
         b, n, mode = x.shape[0], self.n_elites, self.cfg.propagation
         grad = step_grad(obs, action)
         with torch.set_grad_enabled(grad):
             if mode == "mean":
                 mean, _ = self._forward_elites(x.expand(n, -1, -1), grad)
-                return obs.to(self.dtype) + mean.mean(0)
+                return obs + mean.mean(0)
             m = -(-b // n)  # rows per elite, after padding B up to a multiple of n
             xp = x[torch.arange(m * n) % b] if m * n != b else x  # padded rows repeat real ones
-            perm = torch.randperm(m * n, generator=gen) if mode == "ts1" else None
+            perm = torch.randperm(m * n, generator=gen).to(self.device) if mode == "ts1" else None
             if perm is not None:
                 xp = xp[perm]
             # row i of xp goes to elite i mod n: (m*n, X) -> (m, n, X) -> (n, m, X)
             mean, log_std = self._forward_elites(xp.view(m, n, -1).transpose(0, 1), grad)
-            noise = torch.randn(mean.shape, generator=gen, dtype=mean.dtype)
+            noise = torch.randn(mean.shape, generator=gen, dtype=mean.dtype).to(self.device)
             y = torch.addcmul(mean, noise, log_std.exp()).transpose(0, 1).reshape(m * n, -1)
             if perm is not None:
                 y = torch.empty_like(y).index_copy_(0, perm, y)
-            return obs.to(self.dtype) + y[:b]
+            return obs + y[:b]
 
     def achieved(self, obs: Tensor) -> Tensor:
         """(..., D) -> (..., G), via task.achieved_slice."""
@@ -387,8 +401,8 @@ class EnsembleModel:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["net"])
-        self.x_norm = Standardizer.from_state_dict(state["x_norm"])
-        self.y_norm = Standardizer.from_state_dict(state["y_norm"])
-        self.elite_idx = torch.as_tensor(state["elite_idx"])
+        self.x_norm = Standardizer.from_state_dict(state["x_norm"]).to(self.device)
+        self.y_norm = Standardizer.from_state_dict(state["y_norm"]).to(self.device)
+        self.elite_idx = torch.as_tensor(state["elite_idx"]).to(self.device)
         self.fitted = bool(state["fitted"])
         self._elite_params = None

@@ -21,6 +21,7 @@ from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
 from world_models.common import (
     ACTIVATIONS,
+    CPU,
     achieved_of,
     gripper_of,
     model_inputs,
@@ -109,6 +110,13 @@ class MLPModel:
         self.x_norm = Standardizer.identity(self.obs_dim + self.act_dim)
         self.y_norm = Standardizer.identity(self.obs_dim)
         self.fitted = False
+        self.device = CPU
+
+    def to_device(self, device: str | torch.device) -> None:
+        """Fit and step on `device`; the random draws (shuffles, fresh weights) stay on the CPU generator."""
+        self.device = torch.device(device)
+        self.net.to(self.device)
+        self.x_norm, self.y_norm = self.x_norm.to(self.device), self.y_norm.to(self.device)
 
     # fitting ------------------------------------------------------------------------------------
     def fit(self, data: Transitions) -> FitStats:
@@ -117,8 +125,9 @@ class MLPModel:
         x, y = transition_arrays(data, self.obs_dim, self.act_dim)
         tr, va = split_data(data, cfg.val_fraction, self.rng)
         if self.fitted and not cfg.warm_start:
-            self.net = build_net(self.obs_dim + self.act_dim, self.obs_dim, cfg, self.generator)
+            self.net = build_net(self.obs_dim + self.act_dim, self.obs_dim, cfg, self.generator).to(self.device)
             self.fitted = False
+        x, y = x.to(self.device), y.to(self.device)
         self.renormalise(x[tr], y[tr])
         xn, yn = self.x_norm(x), self.y_norm(y)
         x_tr, y_tr = xn[tr], yn[tr]
@@ -164,13 +173,13 @@ class MLPModel:
     def predict_delta(self, obs: Tensor, action: Tensor) -> Tensor:
         """The predicted next_obs - obs in observation units. (B, D), (B, A) -> (B, D)."""
         require_fitted(self.fitted, "MLPModel")
-        x = model_inputs(obs, action, self.obs_dim, self.act_dim, self.dtype)
+        x = model_inputs(obs, action, self.obs_dim, self.act_dim, self.dtype, self.device)
         with torch.set_grad_enabled(step_grad(obs, action)):
             return self.y_norm.inverse(self.net(self.x_norm(x)))
 
     def step(self, obs: Tensor, action: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """(B, D), (B, A) in [-1, 1] (clipped) -> next obs (B, D) float32."""
-        return obs.to(self.dtype) + self.predict_delta(obs, action)
+        return obs.to(self.device, self.dtype) + self.predict_delta(obs, action)
 
     def achieved(self, obs: Tensor) -> Tensor:
         """(..., D) -> (..., G), via task.achieved_slice."""
@@ -190,7 +199,7 @@ class MLPModel:
         require_fitted(self.fitted, "MLPModel")
 
         def dm(t: Tensor) -> Any:
-            return ca.DM(t.detach().double().numpy())
+            return ca.DM(t.detach().double().cpu().numpy())
 
         z = (ca.vertcat(x, u) - dm(self.x_norm.mean)) / dm(self.x_norm.std)
         for m in self.net:
@@ -221,6 +230,6 @@ class MLPModel:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["net"])
-        self.x_norm = Standardizer.from_state_dict(state["x_norm"])
-        self.y_norm = Standardizer.from_state_dict(state["y_norm"])
+        self.x_norm = Standardizer.from_state_dict(state["x_norm"]).to(self.device)
+        self.y_norm = Standardizer.from_state_dict(state["y_norm"]).to(self.device)
         self.fitted = bool(state["fitted"])

@@ -45,8 +45,9 @@ class Standardizer:
         """A variance in standardised units, (..., dim), back in squared data units."""
         return var_z * self.std.square()
 
-    def to(self, dtype: torch.dtype) -> Standardizer:
-        return Standardizer(self.mean.to(dtype), self.std.to(dtype))
+    def to(self, where: torch.dtype | torch.device) -> Standardizer:
+        """The same standardiser in another dtype or on another device."""
+        return Standardizer(self.mean.to(where), self.std.to(where))
 
     def state_dict(self) -> dict[str, Any]:
         return {"mean": self.mean.clone(), "std": self.std.clone()}

@@ -34,7 +34,7 @@ def hand_distances(achieved: Tensor, desired: Tensor, task: Task | None = None) 
     d_pos = torch.linalg.vector_norm(achieved[..., :3] - desired[..., :3], dim=-1)
     if task is not None and task.ignore_position:
         d_pos = torch.zeros_like(d_pos)
-    conj = desired[..., 3:] * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=desired.dtype)
+    conj = desired[..., 3:] * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=desired.dtype, device=desired.device)
     w = _quat_mul(achieved[..., 3:], conj)[..., 0]
     return d_pos, 2.0 * torch.arccos(w.clamp(-1.0, 1.0))
 
