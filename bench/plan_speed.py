@@ -1,7 +1,7 @@
 """Time one plan of the sampling planners on a PETS-sized model cost, and one IPOPT MPC solve.
 
     python bench/plan_speed.py [--threads 2] [--repeats 10] [--particles 1 5] [--dtype float32 bfloat16]
-                               [--propagation ts1 tsinf] [--skip-casadi]
+                               [--propagation ts1 tsinf] [--device cpu] [--skip-casadi]
 
 model cost: a FetchPush rollout (D=25, A=4) of the testbed's EnsembleModel at PETS' size: 5 members
 (all elites) of 4 hidden layers of 200 SiLU units (inputs D + A = 29, outputs mean and log-variance,
@@ -9,7 +9,8 @@ model cost: a FetchPush rollout (D=25, A=4) of the testbed's EnsembleModel at PE
 over the members, one sample each; --propagation tsinf keeps each row on one member, PETS' TS-infinity),
 and the cost is the squared distance of the predicted achieved goal to a goal, summed over steps,
 averaged over particles. --dtype bfloat16 runs the layers after the first
-in bfloat16 (EnsembleConfig.plan_dtype).
+in bfloat16 (EnsembleConfig.plan_dtype). --device cuda fits and rolls the model out on the GPU (the planners
+sample on the CPU, as in the mpc agents: each cost call moves its samples there and the costs back).
 trivial cost: sum of squared actions, so the figure is the planner's own overhead.
 model alone: the model cost called iterations x on one (P, H, A) batch without a planner.
 casadi: a FetchReach-sized MPC (D=10, A=4, H=10, a residual 2 x 64 tanh MLP), warm-started solves.
@@ -34,7 +35,7 @@ from world_models.ensemble import PLAN_DTYPES, PROPAGATIONS, EnsembleConfig, Ens
 D, A, H, POP, ITERS, MEMBERS, HIDDEN, LAYERS = 25, 4, 15, 500, 5, 5, 200, 4
 
 
-def ensemble_cost(particles: int, dtype: str, propagation: str = "ts1", seed: int = 0):
+def ensemble_cost(particles: int, dtype: str, propagation: str = "ts1", seed: int = 0, device: str = "cpu"):
     """A TrajectoryCost (P, H, A) -> (P,) that rolls a PETS-sized EnsembleModel of FetchPush forward.
 
     The model is the testbed's own (5 members, all elites, 4 x 200 SiLU, `propagation`, `plan_dtype`
@@ -43,23 +44,24 @@ def ensemble_cost(particles: int, dtype: str, propagation: str = "ts1", seed: in
     cfg = EnsembleConfig(members=MEMBERS, elites=MEMBERS, hidden=HIDDEN, layers=LAYERS, max_epochs=1,
                          plan_dtype=dtype, propagation=propagation)
     model = EnsembleModel(task, cfg, seed=seed)
+    model.to_device(device)
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=(2000, D)).astype(np.float32)
     act = rng.uniform(-1, 1, size=(2000, A)).astype(np.float32)
     model.fit(Transitions(obs, act, obs + 0.01 * rng.normal(size=obs.shape).astype(np.float32)))
-    obs0 = torch.as_tensor(obs[0])
+    obs0 = torch.as_tensor(obs[0], device=device)
     goal = model.achieved(obs0) + 0.1
     gen = torch.Generator().manual_seed(seed)
 
     def cost(seqs: torch.Tensor) -> torch.Tensor:
         p = seqs.shape[0]
-        acts = seqs.repeat_interleave(particles, 0)
+        acts = seqs.to(device).repeat_interleave(particles, 0)
         x = obs0.expand(p * particles, D)
-        total = torch.zeros(p * particles)
+        total = torch.zeros(p * particles, device=device)
         for h in range(H):
             x = model.step(x, acts[:, h], gen)
             total += (model.achieved(x) - goal).square().sum(-1)
-        return total.view(p, particles).mean(1)
+        return total.view(p, particles).mean(1).cpu()
 
     return cost
 
@@ -122,10 +124,12 @@ def main() -> None:
     p.add_argument("--particles", type=int, nargs="+", default=[1, 5])
     p.add_argument("--dtype", nargs="+", default=["float32", "bfloat16"], choices=list(PLAN_DTYPES))
     p.add_argument("--propagation", nargs="+", default=["ts1"], choices=list(PROPAGATIONS))
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--skip-casadi", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {args.threads} threads; P={POP}, H={H}, iterations={ITERS}")
+    print(f"torch {torch.__version__}, {args.threads} threads, model on {args.device}; P={POP}, H={H}, "
+          f"iterations={ITERS}")
     planners = {
         "cem": CEMConfig(horizon=H, population=POP, elites=50, iterations=ITERS),
         "icem": ICEMConfig(horizon=H, population=POP, elites=50, iterations=ITERS),
@@ -137,7 +141,7 @@ def main() -> None:
         ms = time_plan(make_planner(name, cfg, A, 0), trivial, args.repeats)
         print(f"{name:6s} trivial cost (planner overhead): {ms:7.2f} ms/plan")
     for prop, dtype, particles in itertools.product(args.propagation, args.dtype, args.particles):
-        cost = ensemble_cost(particles, dtype, prop)
+        cost = ensemble_cost(particles, dtype, prop, device=args.device)
         model = time_model(cost, ITERS, args.repeats)
         print(f"{prop}, {dtype}, particles={particles} ({POP * particles} rows per step): model alone x{ITERS}: "
               f"{model:7.1f} ms")
