@@ -168,7 +168,8 @@ class MPCValueAgent(OffPolicyAgent):
     def _inputs_t(self, obs: Tensor, goal: np.ndarray | Tensor) -> Tensor:
         """Normalised actor/critic inputs for predicted observations (B, D) and a goal (G,) or goals (B, G)
         -> (B, D+G)."""
-        o, g = obs.detach().cpu().numpy(), np.asarray(goal)
+        g = goal.detach().cpu().numpy() if isinstance(goal, Tensor) else np.asarray(goal)  # the cost's: on its device
+        o = obs.detach().cpu().numpy()
         return self._inputs(o, np.broadcast_to(g, (o.shape[0], g.shape[-1])))
 
     @torch.no_grad()

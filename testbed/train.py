@@ -296,6 +296,8 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
     if checkpoint is not None:
         collector.load_state_dict(checkpoint["collector"])
         torch.set_rng_state(checkpoint["torch_rng"])
+        if "cuda_rng" in checkpoint and torch.cuda.is_available():  # the noise drawn with randn_like on a GPU
+            torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
         rows, wall_before = checkpoint["metrics"], float(checkpoint["wall_s"])
         runs.write_metrics(run.run_dir, rows)
         if any(run.budget.met(r["test_success_rate"]) for r in rows):  # its first such epoch is already there
@@ -316,6 +318,7 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
             "format": 1, "task": run.task.name, "agent_name": run.spec.name,
             "agent": agent.state_dict(), "collector": collector.state_dict(),
             "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall,
+            **({"cuda_rng": torch.cuda.get_rng_state_all()} if torch.cuda.is_initialized() else {}),
         })
         runs.write_metrics(run.run_dir, rows)
         if board is not None:

@@ -116,7 +116,8 @@ def _errors(model: WorldModel, obs: np.ndarray, episodes: Episodes, ep: np.ndarr
     acts = episodes.actions[ep[:, None], window[:, :-1]]  # (B, K, A)
     dtype = getattr(model, "dtype", torch.float32)
     with torch.no_grad():
-        pred = rollout(model, torch.as_tensor(true[:, 0], dtype=dtype), torch.as_tensor(acts, dtype=dtype), generator)
+        pred = rollout(model, torch.as_tensor(true[:, 0], dtype=dtype), torch.as_tensor(acts, dtype=dtype),
+                       generator).cpu()
         obs_mse = (pred[:, 1:].double() - torch.as_tensor(true[:, 1:], dtype=torch.float64)).square().mean((0, 2))
         if not episodes.achieved.shape[-1]:
             return obs_mse.numpy(), np.full(horizon, np.nan)
