@@ -11,8 +11,6 @@ records them and hands them over as obs["state"].
 
 from __future__ import annotations
 
-import dataclasses
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from typing import Any
@@ -30,7 +28,6 @@ from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
 from world_models.common import episode_transitions, part_errors
 from world_models.cost import CostConfig, make_batched_cost, make_cost
-from world_models.ensemble import native_bf16
 from world_models.registry import get_model
 
 SAMPLING = ("random", "cem", "icem", "mppi")
@@ -41,10 +38,6 @@ def model_from_settings(name: str, settings: str, task: Task, seed: int) -> Any:
     """World model `name` for `task`, its config from comma-separated field=value `settings` (checked)."""
     spec = get_model(name)
     cfg = build(spec.config_cls, split_overrides(_settings(settings), {"m": spec.config_cls})["m"], f"model {name}")
-    if getattr(cfg, "plan_dtype", "float32") == "bfloat16" and not native_bf16():
-        print("model_settings: plan_dtype=bfloat16 needs a CPU with bfloat16 matmuls (amx_bf16, avx512_bf16 or "
-              "bf16), which this one lacks (emulated: ~23x slower); planning in float32", file=sys.stderr)
-        cfg = dataclasses.replace(cfg, plan_dtype="float32")
     return spec.make(task, cfg, seed)
 
 

@@ -14,6 +14,7 @@ Shapes: E members, n elites, B batch, D observation, A action, X = D + A inputs.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -185,6 +186,19 @@ class EnsembleModel:
         self.elite_idx = torch.arange(self.cfg.elites)
         self.fitted = False
         self._elite_params: tuple[list[Tensor], list[Tensor]] | None = None
+        self._told_float32 = False
+
+    def _plan_dtype(self) -> torch.dtype:
+        """cfg.plan_dtype, except bfloat16 on a CPU without bfloat16 matmuls, which plans in float32 (said once):
+        the device decides, so a run moved to a GPU plans in bfloat16 as asked."""
+        if self.cfg.plan_dtype == "bfloat16" and self.device.type == "cpu" and not native_bf16():
+            if not self._told_float32:
+                print("model_settings: plan_dtype=bfloat16 needs a CPU with bfloat16 matmuls (amx_bf16, "
+                      "avx512_bf16 or bf16), which this one lacks (emulated: ~23x slower); planning in float32",
+                      file=sys.stderr)
+                self._told_float32 = True
+            return torch.float32
+        return PLAN_DTYPES[self.cfg.plan_dtype]
 
     def to_device(self, device: str | torch.device) -> None:
         """Fit and step on `device`; the random draws (bootstraps, shuffles, sampled deltas) stay on the
@@ -335,7 +349,7 @@ class EnsembleModel:
             ws[0] = ws[0] / sd[:, None]
             ws[-1][..., :d] *= self.y_norm.std
             bs[-1][..., :d] = bs[-1][..., :d] * self.y_norm.std + self.y_norm.mean
-            low = PLAN_DTYPES[self.cfg.plan_dtype]  # layers after the first; raw inputs need float32
+            low = self._plan_dtype()  # layers after the first; raw inputs need float32
             ws[1:], bs[1:] = [w.to(low) for w in ws[1:]], [b.to(low) for b in bs[1:]]
             self._elite_params = ([w.contiguous() for w in ws], [b.contiguous() for b in bs])
         return self._elite_params

@@ -2,8 +2,10 @@
 
 import numpy as np
 import pytest
+import torch
 
 import agents.mpc
+import world_models.ensemble
 from agents.offpolicy import OffPolicyAgent
 from testbed.collect import Collector
 from testbed.errors import UserError
@@ -106,9 +108,15 @@ def test_mpc_value_ramps_the_critic_in(tmp_path):
 
 
 def test_bfloat16_planning_falls_back_to_float32_on_a_cpu_without_bf16_matmuls(monkeypatch, capsys):
-    monkeypatch.setattr(agents.mpc, "native_bf16", lambda: False)
+    """The model's device decides: a CPU without bf16 matmuls plans in float32 (said once), a GPU in bfloat16."""
+    monkeypatch.setattr(world_models.ensemble, "native_bf16", lambda: False)
     model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
-    assert model.cfg.plan_dtype == "float32" and "planning in float32" in capsys.readouterr().err
-    monkeypatch.setattr(agents.mpc, "native_bf16", lambda: True)
+    assert model.cfg.plan_dtype == "bfloat16" and model._elites()[0][1].dtype == torch.float32
+    model._elite_params = None
+    model._elites()
+    assert capsys.readouterr().err.count("planning in float32") == 1
+    model.device, model._elite_params = torch.device("cuda"), None  # what to_device("cuda") sets; no GPU here
+    assert model._elites()[0][1].dtype == torch.bfloat16
+    monkeypatch.setattr(world_models.ensemble, "native_bf16", lambda: True)
     model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
-    assert model.cfg.plan_dtype == "bfloat16"
+    assert model._elites()[0][1].dtype == torch.bfloat16 and capsys.readouterr().err == ""
