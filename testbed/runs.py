@@ -24,6 +24,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from testbed.errors import UserError
@@ -131,9 +132,40 @@ def read_metrics(run_dir: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
 
 
+RAW_DTYPES = frozenset(np.dtype(t) for t in
+                       ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "bool"))
+"""numpy dtypes a checkpoint stores as raw tensor storage: torch.save pickles an ndarray ~30x slower than a
+tensor of the same bytes (500 MB: 14 s against 0.4 s), and replays are ndarrays of up to GBs"""
+ARRAY_TAG = "__ndarray__"
+
+
+def _tensors(obj: Any) -> Any:
+    """`obj` with every ndarray of a RAW_DTYPES dtype inside dicts, lists and tuples as {ARRAY_TAG: tensor}
+    (zero-copy views)."""
+    if isinstance(obj, np.ndarray) and obj.dtype in RAW_DTYPES and all(s >= 0 for s in obj.strides):
+        return {ARRAY_TAG: torch.from_numpy(obj if obj.flags.writeable else obj.copy())}
+    if isinstance(obj, dict):
+        return {k: _tensors(v) for k, v in obj.items()}
+    if type(obj) in (list, tuple):
+        return type(obj)(_tensors(v) for v in obj)
+    return obj
+
+
+def _arrays(obj: Any) -> Any:
+    """The inverse of _tensors: each {ARRAY_TAG: tensor} back to its ndarray."""
+    if isinstance(obj, dict):
+        if len(obj) == 1 and ARRAY_TAG in obj:
+            return obj[ARRAY_TAG].numpy()
+        return {k: _arrays(v) for k, v in obj.items()}
+    if type(obj) in (list, tuple):
+        return type(obj)(_arrays(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> None:
+    """state -> run_dir/checkpoint.pt, atomically (a kill mid-write leaves the previous checkpoint)."""
     tmp = run_dir / f"checkpoint.pt.{os.getpid()}.tmp"
-    torch.save(state, tmp)
+    torch.save(_tensors(state), tmp)
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, run_dir / "checkpoint.pt")
@@ -152,7 +184,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     if bad is not None:
         raise UserError(f"checkpoint {path} is corrupt ({bad} fails its checksum); resume from a copy or retrain")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = _arrays(torch.load(path, map_location="cpu", weights_only=False))
     except Exception as e:  # torch raises many kinds for a damaged file
         raise UserError(f"checkpoint {path} is corrupt or unreadable ({type(e).__name__})") from None
     if not isinstance(state, dict) or "agent" not in state:
