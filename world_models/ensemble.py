@@ -13,6 +13,7 @@ Shapes: E members, n elites, B batch, D observation, A action, X = D + A inputs.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 from dataclasses import dataclass
@@ -54,8 +55,10 @@ _ACT = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
 _ACT_INPLACE = {"silu": lambda x: F.silu(x, inplace=True), "relu": torch.relu_, "tanh": torch.tanh_}
 
 
+@functools.cache
 def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
-    """True when the CPU has bfloat16 matmuls in hardware, or when its flags cannot be read (not Linux)."""
+    """True when the CPU has bfloat16 matmuls in hardware, or when its flags cannot be read (not Linux); read
+    once per process (each refit rebuilds the planning weights and asks again)."""
     try:
         with open(cpuinfo) as f:
             words = set(f.read().split())

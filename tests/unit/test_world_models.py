@@ -129,8 +129,7 @@ def test_ensemble_max_updates_caps_a_fit_in_whole_epochs():
 
 
 def test_ensemble_bfloat16_planning_path_stays_close_to_float32(monkeypatch):
-    import world_models.ensemble
-    monkeypatch.setattr(world_models.ensemble, "native_bf16", lambda: True)  # emulated bf16 computes the same
+    monkeypatch.setattr("world_models.ensemble.native_bf16", lambda: True)  # emulated bf16 computes the same
     model = _toy_ensemble("mean")
     test = toy_data(200, 6)
     obs, act = t32(test.obs), t32(test.action)
