@@ -3,6 +3,7 @@
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from agents import dapg, mpc, offpolicy, ppo
 from agents.bc import BCAgent, BCConfig
 from agents.dapg import DAPGAgent, DAPGConfig
 from agents.ddpgfd import DDPGfDAgent, DDPGfDConfig
@@ -62,6 +63,14 @@ for _spec in [
 register_agent(PILCO_SPEC)
 register_agent(AgentSpec("dapg", "rl+demos", "DAPG: BC pretraining, then NPG with demo-augmented gradients (--demos)",
                          DAPGConfig, lambda task, cfg, seed: DAPGAgent(task, cfg, seed)))
+
+EPOCH_STEPS = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "mpc_value"),
+                                offpolicy.epoch_steps),
+               "ppo": ppo.epoch_steps, "dapg": dapg.epoch_steps, "bc": lambda task, cfg, n_envs: 0,
+               **dict.fromkeys(("mpc_mlp", "mpc_ensemble", "mpc_oracle"), mpc.epoch_steps)}
+"""env steps per epoch by agent (pilco's trials are not fixed in size)"""
+for _name, _steps in EPOCH_STEPS.items():
+    register_agent(replace(AGENTS[_name], epoch_steps=_steps))
 
 SETTINGS = Path(__file__).parent / "settings"
 """Tuned settings per agent and task, one TOML file per agent (testbed/settings.py)."""

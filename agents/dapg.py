@@ -111,6 +111,11 @@ def conjugate_gradient(fvp: Callable[[torch.Tensor], torch.Tensor], g: torch.Ten
     return x
 
 
+def epoch_steps(task: Task, cfg: DAPGConfig, n_envs: int) -> int:
+    """Env steps per epoch after the first (BC pretraining, none): `rollouts` rollouts of every env."""
+    return cfg.rollouts * n_envs * task.horizon
+
+
 class DAPGAgent:
     def __init__(self, task: Task, cfg: DAPGConfig, seed: int = 0) -> None:
         self.task, self.cfg = task, cfg

@@ -71,7 +71,8 @@ class MPCConfig:
     """pessimism of a stochastic model's plans: each step pays risk x the particles' spread of the
     predicted achieved goal (see world_models.cost); 0 is plain PETS"""
     random_rollouts: int = 1
-    """rollouts of every env with uniform random actions before planning starts"""
+    """rollouts of every env with uniform random actions before planning starts, counted among the first
+    epoch's rollouts (so every epoch holds the same env steps while random_rollouts <= rollouts_per_epoch)"""
     rollouts_per_epoch: int = 2
     """rollouts of every env per epoch (2 x 2 envs x 50 steps = 200 env steps on Fetch)"""
     action_noise: float = 0.0
@@ -97,6 +98,12 @@ class OracleMPCConfig(MPCConfig):
 
     # new defaults only: MPCConfig's docstrings describe these fields (field_docs reads the bases)
     random_rollouts: int = 0
+
+
+def epoch_steps(task: Task, cfg: MPCConfig, n_envs: int) -> int:
+    """Env steps per epoch: rollouts_per_epoch rollouts of every env (the first epoch holds more only when
+    random_rollouts exceeds them)."""
+    return max(cfg.rollouts_per_epoch, cfg.random_rollouts) * n_envs * task.horizon
 
 
 class MPCAgent:
@@ -187,7 +194,7 @@ class MPCAgent:
     def learn(self, collector: Collector, budget: Budget) -> Iterator[EpochStats]:
         while not budget.reached(self.epoch, collector.env_steps):
             success, returns = [], []
-            n = self.cfg.rollouts_per_epoch + (self.cfg.random_rollouts if self.epoch == 0 else 0)
+            n = max(self.cfg.rollouts_per_epoch, self.cfg.random_rollouts if self.epoch == 0 else 0)
             for _ in range(n):
                 ep = collector.rollout(lambda o: self.act(o, explore=True))
                 self.data.append(Episodes(*(None if f is None else f for f in ep[:7])))

@@ -155,6 +155,16 @@ class OffPolicyConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
+def cycles(task: Task, cfg: OffPolicyConfig) -> int:
+    """Cycles per epoch: n_cycles, or baselines' choice (10 on FetchReach, 50 elsewhere)."""
+    return cfg.n_cycles or (10 if task.name.startswith("FetchReach") else 50)
+
+
+def epoch_steps(task: Task, cfg: OffPolicyConfig, n_envs: int) -> int:
+    """Env steps per epoch: every cycle each worker rolls out n_envs episodes."""
+    return cycles(task, cfg) * cfg.workers * n_envs * task.horizon
+
+
 class OffPolicyAgent:
     """A goal-conditioned actor-critic; `rule` picks DDPG, TD3 or SAC."""
 
@@ -163,7 +173,7 @@ class OffPolicyAgent:
         self.rule = RULES[rule]()
         self.her = HerConfig(cfg.her, cfg.her_k)
         self.gamma = cfg.gamma or 1.0 - 1.0 / task.horizon
-        self.n_cycles = cfg.n_cycles or (10 if task.name.startswith("FetchReach") else 50)
+        self.n_cycles = cycles(task, cfg)
         lo, hi = task.reward_range
         bounded = cfg.clip_target and self.rule.bounded_targets  # SAC's soft targets are not: never clipped
         self.target_range = (lo / (1 - self.gamma), hi / (1 - self.gamma)) if bounded else (-np.inf, np.inf)

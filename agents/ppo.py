@@ -149,10 +149,20 @@ def gae(r: torch.Tensor, v: torch.Tensor, gamma: float, lam: float) -> torch.Ten
     return adv
 
 
+def cycles(task: Task, cfg: PPOConfig) -> int:
+    """Cycles per epoch: n_cycles, or 2 on FetchReach and 10 elsewhere."""
+    return cfg.n_cycles or (2 if task.name.startswith("FetchReach") else 10)
+
+
+def epoch_steps(task: Task, cfg: PPOConfig, n_envs: int) -> int:
+    """Env steps per epoch: rollouts_per_cycle rollouts of every env per cycle."""
+    return cycles(task, cfg) * cfg.rollouts_per_cycle * n_envs * task.horizon
+
+
 class PPOAgent:
     def __init__(self, task: Task, cfg: PPOConfig, seed: int = 0) -> None:
         self.task, self.cfg = task, cfg
-        self.n_cycles = cfg.n_cycles or (2 if task.name.startswith("FetchReach") else 10)
+        self.n_cycles = cycles(task, cfg)
         self.obs_norm = Normalizer(task.obs_dim)
         self.goal_norm = Normalizer(task.goal_dim)
         self.net = ActorCritic(task.obs_dim + task.goal_dim, task.act_dim, cfg)

@@ -9,6 +9,7 @@ from experiments.grid import cell_dir, cells, check_cells, collect_demos, prepar
 from experiments.presets import PRESETS, Preset, load_grid, make_grid
 from experiments.progress import GridProgress
 from experiments.report import write_report
+from experiments.rows import parse_row
 from testbed.errors import UserError
 from testbed.registry import COMMANDS, get_agent
 from testbed.registry import PRESETS as REGISTERED
@@ -27,14 +28,16 @@ def choose_grid(preset: str, grid: Path | None, tasks: str | None, agents: str |
     elif tasks is not None or agents is not None:
         if not tasks or not agents:
             raise UserError("a command-line grid needs both --tasks and --agents")
-        for label, value in (("--steps", steps), ("--epochs", epochs)):
-            if value is not None and value < 1:
-                raise UserError(f"{label} must be >= 1, got {value}")
-        names = [a for a in agents.split(",") if a]
-        takes_demos = any("demos" in {f.name for f in fields(get_agent(a).config_cls)} for a in names)
+        if epochs is not None:
+            raise UserError("a grid's budget is env steps, the same for every row whatever its epoch size: give "
+                            "--steps N instead of --epochs")
+        if steps is None or steps < 1:
+            raise UserError(f"a command-line grid needs --steps N >= 1 (env steps per run), got {steps}")
+        names = [parse_row(a) for a in agents.split(",") if a]
+        takes_demos = any("demos" in {f.name for f in fields(get_agent(p.agent).config_cls)}
+                          for r in names for p in (r, r.pretrain) if p is not None)
         chosen = make_grid("custom", {"summary": "a grid from the command line", "tasks": tasks, "agents": agents,
-                                      "seeds": seeds, "steps": steps or 0,
-                                      "epochs": epochs if epochs is not None else (0 if steps else 50),
+                                      "seeds": seeds, "steps": steps,
                                       "demo_episodes": DEMO_EPISODES if takes_demos else 0})
     elif preset in PRESETS:
         chosen = PRESETS[preset]
@@ -85,9 +88,35 @@ def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | 
     return report_dir
 
 
+def report(report_dir: Path, console: Any) -> Path:
+    """Write report_dir's report.md, results.csv and figures again from its files alone (preset.json, each run's
+    config.json and metrics.csv)."""
+    preset = recorded_preset(report_dir)
+    write_report(preset, report_dir)
+    console.print(f"wrote {report_dir / 'report.md'}, results.csv, success.png/svg/pdf, profiles.png/svg/pdf")
+    return report_dir
+
+
+def recorded_preset(report_dir: Path) -> Preset:
+    """The grid a report folder's preset.json records; a folder without one (or a corrupt one): UserError."""
+    import json
+
+    marker = report_dir / "preset.json"
+    if not marker.is_file():
+        raise UserError(f"{report_dir} is not a compare report (no preset.json); give the folder `compare --out` wrote")
+    try:
+        data = json.loads(marker.read_text())
+        data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return Preset(**data)
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, AttributeError):
+        raise UserError(f"{marker} is corrupt or of an older testbed; rerun `testbed compare` into a new "
+                        "folder") from None
+
+
 BACKENDS = {"local": "one process per cell on this machine (the default; no Ray needed)",
             "ray": "one Ray task per cell, on a local instance or a cluster (--address)"}
 """the grid runners `compare --backend` accepts"""
 
 REGISTERED.update(PRESETS)
 COMMANDS["compare"] = compare
+COMMANDS["report"] = report

@@ -3,57 +3,157 @@
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing as mp
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import MISSING, asdict, fields
+from dataclasses import asdict, fields
+from fnmatch import fnmatchcase
 from pathlib import Path
 
 from experiments.presets import Preset
 from experiments.progress import GridProgress
+from experiments.rows import parse_row, protocol_overrides
+from testbed import runs
 from testbed.errors import UserError
 from testbed.registry import get_agent
 from testbed.tasks import TASKS
-from testbed.train import resolve, train
+from testbed.train import INHERITED, Run, TrainConfig, from_run_dir, inherited_overrides, resolve, train
+from testbed.types import Budget
 
 
-def cell_dir(report_dir: Path, task: str, agent: str, seed: int) -> Path:
-    return report_dir / "runs" / f"{task}__{agent}__{seed}"
+def cell_dir(report_dir: Path, task: str, row: str, seed: int) -> Path:
+    return report_dir / "runs" / f"{task}__{parse_row(row).slug}__{seed}"
+
+
+def pretrain_dir(report_dir: Path, task: str, row: str, seed: int) -> Path:
+    """Where a row's pretraining run (the `bc` of `bc>ddpg_her`) lives, beside the row's own run."""
+    return cell_dir(report_dir, task, row, seed).with_name(cell_dir(report_dir, task, row, seed).name + "__pretrain")
 
 
 def cells(preset: Preset) -> list[tuple[str, str, int]]:
-    return [(t, a, s) for t in preset.tasks for a in preset.agents for s in preset.seeds]
+    """(task, row, seed) in the listed order: task by task, seed by seed, row by row."""
+    return [(t, a, s) for t in preset.tasks for s in preset.seeds for a in preset.agents]
+
+
+def demo_expert(task: str) -> str:
+    """Who demonstrates `task` in a grid: its scripted expert where it has one, else mpc_oracle (planning on
+    the simulator itself)."""
+    from demos.experts import EXPERTS
+
+    return "scripted" if task.removesuffix("-dense") in EXPERTS else "mpc_oracle"
 
 
 def demo_id(task: str) -> str:
-    """The id of the scripted demos a preset collects for `task`."""
+    """The id of the demos a preset collects for `task`."""
     from demos.dataset import default_id
 
-    return default_id(TASKS[task], "scripted")
+    return default_id(TASKS[task], demo_expert(task))
 
 
-def _overrides(preset: Preset, jobs: int, task: str, agent: str) -> list[str]:
+ORACLE_EXPERT = ("rollouts_per_epoch=1", "population=16", "horizon=8", "iterations=2", "n_test=10", "n_workers=0")
+"""the mpc_oracle planner that demonstrates tasks without a scripted expert (the Hand tasks: 0.80-0.90
+success at ~6.5 env steps/s, bench/RESULTS.md, issue 12); one epoch of it makes the expert's run folder"""
+
+
+def _takes_demos(agent: str) -> bool:
+    return "demos" in {f.name for f in fields(get_agent(agent).config_cls)}
+
+
+def _overrides(preset: Preset, jobs: int, task: str, name: str, pretrain: bool = False) -> list[str]:
+    """A row's settings in the order they apply: the grid's, the row's own, then the protocol's (the test
+    episodes; the plain start states unless the row's name sets an aid). pretrain: those of the row's
+    pretraining run instead (the grid's overrides are the row's own run's)."""
+    row = parse_row(name)
+    part = row.pretrain if pretrain and row.pretrain is not None else row
     # with one run per core, each run steps its envs in its own process and uses one torch thread
     per_run = ["n_workers=0", "torch_threads=1"] if jobs > 1 else []
-    takes_demos = "demos" in {f.name for f in fields(get_agent(agent).config_cls)}
-    demos = [f"demos={demo_id(task)}"] if takes_demos and preset.demo_episodes else []
-    return per_run + demos + list(preset.overrides) + list(preset.agent_overrides.get(agent, ()))
+    demos = [f"demos={demo_id(task)}"] if _takes_demos(part.agent) and preset.demo_episodes else []
+    grid = [] if part is not row else [*preset.overrides, *preset.agent_overrides.get(name, ())]
+    declared = {f.name for f in fields(get_agent(part.agent).config_cls)} | {f.name for f in fields(TrainConfig)}
+    return per_run + demos + grid + part.own_overrides() + protocol_overrides(part, preset.n_test, declared)
 
 
-def _run_cell(task: str, agent: str, seed: int, preset: Preset, run_dir: Path, jobs: int) -> tuple[str, str, int]:
-    run = resolve(task, agent, seed, _overrides(preset, jobs, task, agent), preset.budget(), run_dir)
+def _resolve(preset: Preset, task: str, name: str, seed: int, run_dir: Path, jobs: int,
+             eval_every: int | None = None, pretrain: bool = False) -> Run:
+    """The run of one cell (or of its pretraining); a bad setting is a UserError that names the row."""
+    row = parse_row(name)
+    agent = row.pretrain.agent if pretrain and row.pretrain is not None else row.agent
+    try:
+        return resolve(task, agent, seed, _overrides(preset, jobs, task, name, pretrain),
+                       preset.budget(task, name, eval_every), run_dir)
+    except UserError as e:
+        raise UserError(f"row {name!r} on {task}: {e}") from None
+
+
+def eval_every(preset: Preset, task: str) -> int:
+    """The task's env steps between tests: the grid's, or the least common multiple of its rows' epoch
+    sizes. Every row's epoch size must divide it, so every row tests at the same env steps; UserError if not."""
+    sizes = {}
+    for name in preset.agents:
+        row = parse_row(name)
+        run = _resolve(preset, task, name, preset.seeds[0], Path("unused"), 2)
+        size = run.spec.epoch_steps(run.task, run.agent_cfg, run.train_cfg.n_envs) if run.spec.epoch_steps else None
+        if size is None:
+            raise UserError(f"row {name!r}: agent {row.agent!r} has no fixed epoch size; a grid cannot test it "
+                            "at the same env steps as the other rows")
+        sizes[name] = size
+    every = _by_task_or_none(preset, task)
+    if not every:
+        return math.lcm(*[s for s in sizes.values() if s]) if any(sizes.values()) else preset.task_steps(task)
+    off = [f"{n} ({s:,})" for n, s in sizes.items() if s and every % s]
+    if off:
+        raise UserError(f"grid {preset.name}: on {task} eval_every = {every:,} env steps is not a multiple of the "
+                        f"epoch of {', '.join(off)}; choose a multiple of every row's epoch, or change their "
+                        "n_cycles")
+    return every
+
+
+def _by_task_or_none(preset: Preset, task: str) -> int | None:
+    value = None
+    for pattern, v in preset.eval_every.items():
+        if fnmatchcase(task, pattern):
+            value = v
+    return value
+
+
+def _run_cell(task: str, name: str, seed: int, preset: Preset, run_dir: Path, jobs: int) -> tuple[str, str, int]:
+    """Train one cell, resuming what its folder holds; a row with pretraining trains that run first (beside
+    its own) and starts from its policy, with its network's shape."""
+    every = eval_every(preset, task)
+    run = _resolve(preset, task, name, seed, run_dir, jobs, every)
+    if parse_row(name).pretrain is not None:
+        source_dir = pretrain_dir(run_dir.parent.parent, task, name, seed)
+        source = _resolve(preset, task, name, seed, source_dir, jobs, every, pretrain=True)
+        train(source, resume=(source_dir / "config.json").exists())
+        given = _overrides(preset, jobs, task, name)
+        run = resolve(task, run.spec.name, seed, inherited_overrides(from_run_dir(source_dir), run.spec, given) + given,
+                      run.budget, run_dir)
+        run.init_from = str(source_dir)
     train(run, resume=(run_dir / "config.json").exists())
-    return task, agent, seed
+    return task, name, seed
 
 
 def check_cells(preset: Preset) -> None:
-    """Resolve every cell: a bad name or number anywhere in the grid is a UserError before anything runs."""
-    for task, agent, seed in cells(preset):
-        resolve(task, agent, seed, _overrides(preset, 2, task, agent), preset.budget(), Path("unused"))
+    """Resolve every cell: a bad row, name or number anywhere in the grid is a UserError before anything runs,
+    and so is an evaluation interval that some row's epochs do not divide."""
+    for task in preset.tasks:
+        every = eval_every(preset, task)
+        for name in preset.agents:
+            row = parse_row(name)
+            for seed in preset.seeds:
+                _resolve(preset, task, name, seed, Path("unused"), 2, every)
+            if row.pretrain is not None:
+                _resolve(preset, task, name, preset.seeds[0], Path("unused"), 2, every, pretrain=True)
+                if not _takes_demos(row.pretrain.agent) or not preset.demo_episodes:
+                    raise UserError(f"row {name!r}: its pretraining learns from demos; give the grid "
+                                    "demo_episodes = N")
 
 
 def prepare(preset: Preset, report_dir: Path) -> None:
-    """Check every cell resolves and claim the report folder (or check it belongs to this preset)."""
+    """Check every cell resolves and claim the report folder, or (a folder that holds a report) check that
+    every cell it already holds was trained with the settings this grid gives that cell. A grid may grow
+    (new tasks, rows, seeds, a longer budget: its cells resume to it); it may not change a cell's settings."""
     check_cells(preset)
     if report_dir.exists() and not report_dir.is_dir():
         raise UserError(f"--out {report_dir} is a file, not a folder; choose another")
@@ -62,20 +162,44 @@ def prepare(preset: Preset, report_dir: Path) -> None:
         if not marker.exists():
             raise UserError(f"--out {report_dir} exists and is not a compare report; choose another folder")
         try:
-            recorded = json.loads(marker.read_text())
+            json.loads(marker.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError, OSError):
             raise UserError(f"--out {report_dir}: its preset.json is corrupt; choose another folder") from None
-        defaults = {f.name: f.default for f in fields(Preset) if f.default is not MISSING}  # fields added later
-        recorded = {**json.loads(json.dumps(defaults)), **recorded} if isinstance(recorded, dict) else recorded
-        if recorded != json.loads(json.dumps(asdict(preset))):
-            raise UserError(f"--out {report_dir} holds a report of another grid; choose another folder")
-        return
+        for task, name, seed in cells(preset):
+            check_held(preset, task, name, seed, cell_dir(report_dir, task, name, seed))
     report_dir.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(asdict(preset), indent=2))
 
 
+SAME = ("task", "agent", "seed", "train", "agent_config", "settings")
+"""what a cell's config.json must share with the grid's resolved run for the grid to resume it"""
+WHERE = ("n_workers", "torch_threads", "device")
+"""run settings that say where a cell ran, not what it learned: a cell may resume elsewhere"""
+
+
+def check_held(preset: Preset, task: str, name: str, seed: int, run_dir: Path) -> None:
+    """UserError unless the cell in run_dir (if any) was trained with what the grid gives it now."""
+    if not (run_dir / "config.json").exists():
+        return
+    held = runs.read_config(run_dir)
+    want = _resolve(preset, task, name, seed, run_dir, 2, eval_every(preset, task)).config()
+    for key in SAME:
+        a, b = held.get(key), want.get(key)
+        if key == "train" and isinstance(a, dict) and isinstance(b, dict):
+            a, b = ({k: v for k, v in d.items() if k not in WHERE} for d in (a, b))
+        if key == "agent_config" and parse_row(name).pretrain is not None and isinstance(a, dict):
+            b = {**b, **{k: a[k] for k in INHERITED if k in a}}  # the shape it took from its pretraining
+        if json.dumps(a, sort_keys=True) != json.dumps(b, sort_keys=True):
+            raise UserError(f"--out {run_dir.parent.parent}: cell {task}/{name}/seed {seed} was trained with other "
+                            f"{key} than this grid gives it; choose another folder (or the grid it was run with)")
+    if (held.get("budget") or {}).get("eval_every") != eval_every(preset, task):
+        raise UserError(f"--out {run_dir.parent.parent}: cell {task}/{name}/seed {seed} was tested at other env "
+                        "steps than this grid's; choose another folder")
+
+
 def collect_demos(preset: Preset, report_dir: Path) -> None:
-    """Scripted demos for every task of the preset, in the report's own Minari folder (kept for resumes)."""
+    """Demos for every task of the preset, in the report's own Minari folder (kept for resumes): from the
+    scripted expert, or where a task has none from an mpc_oracle run made for it in report_dir/experts."""
     if not preset.demo_episodes:
         return
     os.environ["MINARI_DATASETS_PATH"] = str((report_dir / "minari").resolve())  # the runs' processes inherit it
@@ -83,15 +207,23 @@ def collect_demos(preset: Preset, report_dir: Path) -> None:
     from demos.dataset import local_ids
 
     for task in preset.tasks:
-        if demo_id(task) not in local_ids():
-            collect(task=task, expert="scripted", episodes=preset.demo_episodes, noise=0.0, only_success=False,
-                    dataset_id=demo_id(task), seed=0)
+        if demo_id(task) in local_ids():
+            continue
+        expert = "scripted"
+        if demo_expert(task) != "scripted":
+            expert_dir = report_dir / "experts" / f"{task}__mpc_oracle"
+            if not (expert_dir / "checkpoint.pt").exists():
+                train(resolve(task, "mpc_oracle", 0, list(ORACLE_EXPERT), Budget(epochs=1), expert_dir),
+                      resume=(expert_dir / "config.json").exists())
+            expert = str(expert_dir)
+        collect(task=task, expert=expert, episodes=preset.demo_episodes, noise=0.0, only_success=False,
+                dataset_id=demo_id(task), seed=0)
 
 
 def run_grid(preset: Preset, report_dir: Path, jobs: int, progress: GridProgress) -> None:
     """Train every cell with `jobs` local processes in parallel; a killed grid resumes where it stopped.
     A cell that fails does not stop the others; the failures are raised together at the end."""
-    todo = progress.longest_first(cells(preset))
+    todo = progress.longest_first(cells(preset)) if preset.order == "longest" else cells(preset)
     if jobs <= 1:
         for c in todo:
             progress.update(running={c})

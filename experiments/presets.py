@@ -1,24 +1,33 @@
-"""Grids for `testbed compare`: tasks x agents x seeds under one budget, written as data (TOML).
+"""Grids for `testbed compare`: tasks x rows x seeds under one protocol, written as data (TOML).
 
 The shipped presets are the files in experiments/grids/ (`testbed compare --list`); a user's grid is a
 file of the same form (`--grid FILE`) or command-line lists (`--tasks ... --agents ... --seeds 0-4`):
 
     summary = "what the grid answers"
     tasks = ["FetchPush", "FetchPickAndPlace"]
-    agents = ["ddpg_her", "her_bc"]
+    agents = ["ddpg_her@tuned", "her_bc", "bc>ddpg_her@finetune"]   # rows: experiments/rows.py
     seeds = "0-4"                 # or a list [0, 1, 2]
-    steps = 300000                # env steps per run (or epochs = N)
-    overrides = ["n_test=20"]     # field=value for every run
-    demo_episodes = 100           # scripted demos collected per task for the agents that take --demos
-    until = 1.0                   # optional: a run stops at its first epoch with this test success
+    steps = 300000                # env steps per run, or per task: {FetchPush = 300000, "Hand*" = 1000000}
+    eval_every = 10000            # test every this many env steps (per task too); default: every row's epoch
+    n_test = 20                   # test episodes per evaluation, every row alike
+    overrides = ["n_step=3"]      # field=value for every run
+    demo_episodes = 100           # scripted demos collected per task for the rows that take --demos
+    until = 1.0                   # optional: a run stops at its first test with this success
+    order = "listed"              # or "longest" (the default): which cells start first
     [agent_overrides]
     her_bc = ["demo_batch_size=128"]
+    [stop_early]                  # rows too slow for the budget: they stop here, and the report says so
+    mpc_ensemble = 50000
+
+The protocol is the grid's, the same for every row of a task: the budget in env steps, the evaluation
+points, the test episodes, the plain start states (a row that trains from other starts says so in its name).
 """
 
 from __future__ import annotations
 
 import tomllib
 from dataclasses import dataclass, field, fields
+from fnmatch import fnmatchcase
 from pathlib import Path
 from typing import Any
 
@@ -37,27 +46,55 @@ class Preset:
     summary: str
     tasks: tuple[str, ...]
     agents: tuple[str, ...]
+    """the rows, each named as experiments/rows.py parses them"""
     seeds: tuple[int, ...]
-    epochs: int = 0
-    """budget in epochs per run, when steps is 0"""
+    steps: dict[str, int] = field(default_factory=dict)
+    """env steps per run, by task pattern (fnmatch, later patterns win); the same for every row of a task"""
+    eval_every: dict[str, int] = field(default_factory=dict)
+    """env steps between tests, by task pattern; a task not named tests at the least common multiple of its
+    rows' epoch sizes"""
+    n_test: int = 20
+    """test episodes per evaluation, for every row"""
     overrides: tuple[str, ...] = field(default_factory=tuple)
-    steps: int | None = None
-    """budget in env steps for every run instead of epochs (epochs differ in size between families)"""
     demo_episodes: int = 0
     """scripted demos per task, collected into the report folder for the agents that take --demos"""
     agent_overrides: dict[str, tuple[str, ...]] = field(default_factory=dict)
-    """extra overrides for some agents only, after `overrides` (e.g. how an MPC agent splits its budget)"""
+    """extra overrides for some rows only, after `overrides` (e.g. how an MPC agent splits its budget)"""
     improvement: tuple[str, ...] = ()
-    """two agents X, Y whose probability of improvement P(X > Y) the report gives (default: every agent
+    """two rows X, Y whose probability of improvement P(X > Y) the report gives (default: every row
     against the grid's first)"""
     until: float | None = None
-    """stop each run at its first epoch with test success >= until (1.0: a run stops once solved); the
-    report holds a stopped run's last success to the end of the budget"""
+    """stop each run at its first test with success >= until (1.0: a run stops once solved); the report
+    holds a stopped run's last success to the end of the budget"""
+    stop_early: dict[str, int] = field(default_factory=dict)
+    """rows too slow for the task's budget and the env steps they stop at (the report marks them)"""
+    order: str = "longest"
+    """which cells start first: longest (the dearest first: the grid ends soonest) or listed (task by task,
+    seed by seed, row by row: a grid stopped part way holds whole tasks)"""
 
-    def budget(self) -> Budget:
-        if self.steps:
-            return Budget(env_steps=self.steps, success=self.until)
-        return Budget(epochs=self.epochs, success=self.until)
+    def task_steps(self, task: str) -> int:
+        """The task's budget in env steps."""
+        return _by_task(self.steps, task, "steps", self.name)
+
+    def row_steps(self, task: str, row: str) -> int:
+        """The env steps a row trains on the task: the task's budget, or less where the row stops early."""
+        return min(self.task_steps(task), self.stop_early.get(row, self.task_steps(task)))
+
+    def budget(self, task: str, row: str, eval_every: int | None) -> Budget:
+        return Budget(env_steps=self.row_steps(task, row), success=self.until, eval_every=eval_every)
+
+
+def _by_task(table: dict[str, int], task: str, what: str, grid: str) -> int:
+    value = None
+    for pattern, v in table.items():
+        if fnmatchcase(task, pattern):
+            value = v
+    if value is None:
+        raise UserError(f"grid {grid}: {what} names no value for task {task!r} (patterns: {', '.join(table)})")
+    return value
+
+
+ORDERS = ("longest", "listed")
 
 
 def parse_seeds(spec: Any) -> tuple[int, ...]:
@@ -92,9 +129,22 @@ def _strings(value: Any, what: str) -> tuple[str, ...]:
     return tuple(value)
 
 
+def _per_task(value: Any, key: str, name: str, tasks: tuple[str, ...]) -> dict[str, int]:
+    """An int for every task, or a table of task patterns -> int; each >= 1."""
+    table = value if isinstance(value, dict) else {"*": value}
+    for pattern, v in table.items():
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise UserError(f"grid {name}: {key} must be an integer >= 1 (or a table of task = integer), "
+                            f"got {v!r}" + (f" for {pattern!r}" if pattern != "*" else ""))
+    return table
+
+
 def make_grid(name: str, data: dict[str, Any]) -> Preset:
     """A Preset from the grid file's (or the command line's) fields; unknown or ill-typed fields: UserError."""
     known = {f.name for f in fields(Preset)} - {"name"}
+    if "epochs" in data:
+        raise UserError(f"grid {name}: budgets are env steps, the same for every row whatever its epoch size: "
+                        "write steps = N instead of epochs")
     unknown = set(data) - known
     if unknown:
         raise UserError(f"grid {name}: unknown field(s) {', '.join(sorted(unknown))}; "
@@ -102,27 +152,51 @@ def make_grid(name: str, data: dict[str, Any]) -> Preset:
     for need in ("tasks", "agents"):
         if need not in data:
             raise UserError(f"grid {name}: needs {need} = [...]")
+    if "steps" not in data:
+        raise UserError(f"grid {name}: give a budget, steps = N (env steps per run)")
+    tasks, agents = _strings(data["tasks"], "tasks"), _strings(data["agents"], "agents")
+    for what, names in (("tasks", tasks), ("agents", agents)):
+        if not names:
+            raise UserError(f"grid {name}: {what} is empty; name at least one")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise UserError(f"grid {name}: {what} names {', '.join(twice)} twice; a row or task is one line")
     ints = {}
-    for key in ("epochs", "steps", "demo_episodes"):
-        value = data.get(key, 0)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-            raise UserError(f"grid {name}: {key} must be an integer >= 0, got {value!r}")
+    for key in ("demo_episodes", "n_test"):
+        value = data.get(key, 0 if key == "demo_episodes" else 20)
+        if not isinstance(value, int) or isinstance(value, bool) or value < (key == "n_test"):
+            raise UserError(f"grid {name}: {key} must be an integer >= {int(key == 'n_test')}, got {value!r}")
         ints[key] = value
-    if not ints["epochs"] and not ints["steps"]:
-        raise UserError(f"grid {name}: give a budget, steps = N or epochs = N")
     until = data.get("until")
     if until is not None and (isinstance(until, bool) or not isinstance(until, int | float) or not 0 < until <= 1):
         raise UserError(f"grid {name}: until is a test success rate in (0, 1], got {until!r}")
+    order = data.get("order", "longest")
+    if order not in ORDERS:
+        raise UserError(f"grid {name}: order must be one of {', '.join(ORDERS)}, got {order!r}")
     per_agent = data.get("agent_overrides", {})
     if not isinstance(per_agent, dict):
-        raise UserError(f"grid {name}: agent_overrides must be a table of agent = [\"field=value\", ...]")
-    return Preset(name=name, summary=str(data.get("summary", "")), tasks=_strings(data["tasks"], "tasks"),
-                  agents=_strings(data["agents"], "agents"), seeds=parse_seeds(data.get("seeds", [0])),
-                  epochs=ints["epochs"], steps=ints["steps"] or None, demo_episodes=ints["demo_episodes"],
-                  overrides=_strings(data.get("overrides", []), "overrides"),
-                  agent_overrides={a: _strings(v, f"agent_overrides.{a}") for a, v in per_agent.items()},
-                  improvement=_pair(data.get("improvement", []), name),
-                  until=None if until is None else float(until))
+        raise UserError(f"grid {name}: agent_overrides must be a table of row = [\"field=value\", ...]")
+    stop = data.get("stop_early", {})
+    if not isinstance(stop, dict):
+        raise UserError(f"grid {name}: stop_early must be a table of row = env steps")
+    for table, what in ((per_agent, "agent_overrides"), (stop, "stop_early")):
+        strays = sorted(set(table) - set(agents))
+        if strays:
+            raise UserError(f"grid {name}: {what} names {', '.join(strays)}, not a row of the grid; its rows: "
+                            f"{', '.join(agents)}")
+    overrides = _strings(data.get("overrides", []), "overrides")
+    agent_overrides = {a: _strings(v, f"agent_overrides.{a}") for a, v in per_agent.items()}
+    for o in (*overrides, *(o for v in agent_overrides.values() for o in v)):
+        if o.split("=", 1)[0] in ("n_test", "side_test"):
+            raise UserError(f"grid {name}: {o!r}: the test episodes are the grid's, the same for every row; "
+                            "write n_test = N in the grid")
+    return Preset(name=name, summary=str(data.get("summary", "")), tasks=tasks, agents=agents,
+                  seeds=parse_seeds(data.get("seeds", [0])), steps=_per_task(data["steps"], "steps", name, tasks),
+                  eval_every=_per_task(data.get("eval_every", {}), "eval_every", name, tasks),
+                  n_test=ints["n_test"], demo_episodes=ints["demo_episodes"], overrides=overrides,
+                  agent_overrides=agent_overrides, improvement=_pair(data.get("improvement", []), name),
+                  until=None if until is None else float(until),
+                  stop_early=_per_task(stop, "stop_early", name, tasks) if stop else {}, order=order)
 
 
 def _pair(value: Any, name: str) -> tuple[str, ...]:

@@ -18,11 +18,10 @@ import socket
 from pathlib import Path
 from typing import Any
 
-from experiments.grid import POLL_S, _overrides, _run_cell, cell_dir, cells, one_line, raise_failures
+from experiments.grid import POLL_S, _resolve, _run_cell, cell_dir, cells, one_line, raise_failures
 from experiments.presets import Preset
 from experiments.progress import Cell, GridProgress
 from testbed.errors import UserError
-from testbed.train import resolve
 
 RETRIES = 3
 """times Ray reruns a cell whose worker process or node died"""
@@ -53,7 +52,7 @@ def check_address(address: str) -> None:
 
 def cell_resources(preset: Preset, cell: Cell, jobs: int) -> dict[str, float]:
     """What one cell asks Ray for: one CPU (its runs use one torch thread), and a GPU if it asks device=cuda."""
-    run = resolve(*cell, _overrides(preset, jobs, *cell[:2]), preset.budget(), Path("unused"))
+    run = _resolve(preset, *cell, Path("unused"), jobs)
     return {"num_cpus": 1, "num_gpus": 1 if run.train_cfg.device == "cuda" else 0}
 
 

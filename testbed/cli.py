@@ -112,6 +112,8 @@ def train(
     steps: int | None = typer.Option(None, help="budget of env steps: stop at the first epoch end at or past it"),
     until: float | None = typer.Option(None, help="also stop at the first epoch whose test success is >= this "
                                        "(e.g. 0.9: env steps to 0.9)"),
+    eval_every: int | None = typer.Option(None, help="test at the first epoch end at or past every multiple of "
+                                          "this many env steps (default: after every epoch)"),
     out: Path | None = typer.Option(None, help="run directory (default: a new folder under runs/)"),
     resume: Path | None = typer.Option(None, help="continue the killed or finished run in this directory"),
     demos: str | None = typer.Option(None, help="demonstration dataset id, for agents that learn from demos"),
@@ -125,7 +127,7 @@ def train(
     from testbed.train import train as run_training
 
     overrides = list(ctx.args) + ([f"demos={demos}"] if demos else [])
-    check_budget(Budget(epochs, steps, until))
+    check_budget(Budget(epochs, steps, until, eval_every))
     if resume is not None:
         if seed is not None or out is not None:
             raise UserError("--resume continues the run in its own folder with its own seed; drop --seed and --out")
@@ -133,19 +135,20 @@ def train(
         for label, given, recorded in (("task", task, run.task.name), ("agent", agent, run.spec.name)):
             if given is not None and given != recorded:
                 raise UserError(f"--resume {resume}: that run is {label} {recorded!r}, not {given!r}")
-        if overrides or init_from is not None:
-            raise UserError("--resume takes no overrides or --init-from; the run keeps the config it was started with")
+        if overrides or init_from is not None or eval_every is not None:
+            raise UserError("--resume takes no overrides, --eval-every or --init-from; the run keeps the config "
+                            "it was started with")
         if epochs is not None or steps is not None:
-            run.budget = Budget(epochs, steps, until)
+            run.budget = Budget(epochs, steps, until, run.budget.eval_every)
         elif until is not None:
-            run.budget = Budget(run.budget.epochs, run.budget.env_steps, until)
+            run.budget = Budget(run.budget.epochs, run.budget.env_steps, until, run.budget.eval_every)
     else:
         if task is None or agent is None:
             raise UserError("train needs --task and --agent (or --resume DIR)")
         from testbed.config import check_seed
 
         seed = check_seed(0 if seed is None else seed)
-        budget = Budget(epochs if epochs is not None or steps is not None else 50, steps, until)
+        budget = Budget(epochs if epochs is not None or steps is not None else 50, steps, until, eval_every)
         run_dir = out or runs.default_run_dir(task, agent, seed)
         if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
             raise UserError(f"--out {run_dir} already exists and is not empty; choose another folder or --resume it")
@@ -235,6 +238,15 @@ def compare(
                         epochs=epochs, overrides=list(ctx.args), out=out, jobs=jobs or os.cpu_count() or 1,
                         dry_run=dry_run, console=console,
                         backend=backend, address=address)
+
+
+@app.command()
+def report(report_dir: Path = typer.Argument(..., help="a folder `testbed compare` wrote (with its preset.json)"),
+           ) -> None:
+    """Write a comparison's report.md, results.csv and figures again from its files alone (preset.json, and
+    each run's config.json and metrics.csv): e.g. bench/manipulation after more cells finished."""
+    load_plugins()
+    COMMANDS["report"](report_dir, console)
 
 
 INTERRUPTED = 130

@@ -32,6 +32,9 @@ class AgentSpec:
     """the agent acts on MuJoCo states: the collector records them and passes them as obs["state"]"""
     settings_file: Path | None = None
     """the agent's tuned settings per task (TOML, testbed/settings.py), or None"""
+    epoch_steps: Callable[[Task, Any, int], int] | None = None
+    """env steps one epoch spends, from the task, the agent's config and the run's n_envs (0: none, as bc);
+    None where it is not fixed. A grid's evaluation points must be multiples of it"""
 
 
 AGENTS: dict[str, AgentSpec] = {}

@@ -125,7 +125,7 @@ class Run:
             "agent": self.spec.name,
             "seed": self.seed,
             "budget": {"epochs": self.budget.epochs, "env_steps": self.budget.env_steps,
-                       "success": self.budget.success},
+                       "success": self.budget.success, "eval_every": self.budget.eval_every},
             "train": to_dict(self.train_cfg),
             "agent_config": to_dict(self.agent_cfg),
             "init_from": self.init_from,
@@ -136,7 +136,7 @@ class Run:
 
 def check_budget(budget: Budget) -> None:
     """UserError unless every given part of the budget (--epochs, --steps) is >= 1 and --until in (0, 1]."""
-    for label, value in (("epochs", budget.epochs), ("steps", budget.env_steps)):
+    for label, value in (("epochs", budget.epochs), ("steps", budget.env_steps), ("eval-every", budget.eval_every)):
         if value is not None and value < 1:
             raise UserError(f"--{label} must be >= 1, got {value}")
     if budget.success is not None and not 0 < budget.success <= 1:
@@ -178,7 +178,8 @@ def from_run_dir(run_dir: Path) -> Run:
 
 
 def recorded_budget(recorded: Any, run_dir: Path) -> Budget:
-    """The budget config.json records (epochs, env_steps, success: absent before --until existed), checked."""
+    """The budget config.json records (epochs, env_steps, success, eval_every: the last two absent in runs
+    from before they existed), checked."""
     def number(key: str, kind: tuple[type, ...]) -> Any:
         value = recorded.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, kind)):
@@ -187,7 +188,8 @@ def recorded_budget(recorded: Any, run_dir: Path) -> Budget:
 
     if not isinstance(recorded, dict):
         raise UserError(f"{run_dir}/config.json: budget must be a table of epochs, env_steps, success")
-    budget = Budget(number("epochs", (int,)), number("env_steps", (int,)), number("success", (int, float)))
+    budget = Budget(number("epochs", (int,)), number("env_steps", (int,)), number("success", (int, float)),
+                    number("eval_every", (int,)))
     try:
         check_budget(budget)
     except UserError as e:
@@ -231,7 +233,8 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
     """Train until the budget (or its test success, --until), writing a row and a checkpoint per epoch.
     Returns the metric rows.
 
-    The run folder's lock is held throughout (a second writer gets a UserError). With resume, continues
+    The run folder's lock is held throughout (a second writer gets a UserError); config.json says
+    `"finished": true` once the budget (or --until) ends the run, false while it runs. With resume, continues
     from run_dir/checkpoint.pt (from scratch only if the run died before its first epoch); rows after the
     checkpoint are dropped, so no epoch is lost or repeated.
     """
@@ -251,15 +254,17 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
         if not resume and (run.run_dir / "config.json").exists():
             raise UserError(f"--out {run.run_dir} already holds a run; choose another folder or --resume it")
         if resume and (run.run_dir / "config.json").exists():  # keep its provenance; record the budget now
-            runs.update_config(run.run_dir, budget=run.config()["budget"])
+            runs.update_config(run.run_dir, budget=run.config()["budget"], finished=False)
         else:
-            runs.write_config(run.run_dir, run.config())
+            runs.write_config(run.run_dir, {**run.config(), "finished": False})
         collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed,
                               record_states=run.spec.needs_states, grasp_starts=run.train_cfg.grasp_starts)
         try:
-            return _epochs(run, agent, collector, checkpoint, on_epoch)
+            rows = _epochs(run, agent, collector, checkpoint, on_epoch)
         finally:
             collector.close()
+        runs.update_config(run.run_dir, finished=True)  # its budget (or its --until) reached, not killed
+        return rows
 
 
 def _restore(run: Run, agent: Any) -> dict[str, Any] | None:
@@ -305,29 +310,35 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
     board = scalars_writer(run, rows)
     start = time.perf_counter()
     for stats in agent.learn(collector, run.budget):
-        test_success, test_return = evaluate(agent, collector, run.train_cfg.n_test)
+        last_tested = int(rows[-1]["env_steps"]) if rows else 0
+        last = run.budget.reached(stats.epoch, stats.env_steps)
+        tested = last or run.budget.due(stats.env_steps, last_tested)
+        if tested:
+            test_success, test_return = evaluate(agent, collector, run.train_cfg.n_test)
+            wall = wall_before + time.perf_counter() - start
+            rows.append({
+                "epoch": stats.epoch, "env_steps": stats.env_steps, "wall_s": round(wall, 3),
+                "test_success_rate": test_success, "test_return": test_return,
+                "train_success_rate": stats.train_success_rate, "train_return": stats.train_return,
+                **stats.losses,
+            })
         wall = wall_before + time.perf_counter() - start
-        row = {
-            "epoch": stats.epoch, "env_steps": stats.env_steps, "wall_s": round(wall, 3),
-            "test_success_rate": test_success, "test_return": test_return,
-            "train_success_rate": stats.train_success_rate, "train_return": stats.train_return,
-            **stats.losses,
-        }
-        rows.append(row)
         runs.save_checkpoint(run.run_dir, {
             "format": 1, "task": run.task.name, "agent_name": run.spec.name,
             "agent": agent.state_dict(), "collector": collector.state_dict(),
             "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall,
             **({"cuda_rng": torch.cuda.get_rng_state_all()} if torch.cuda.is_initialized() else {}),
         })
+        if not tested:  # the epoch's checkpoint is written; its row comes with the next test
+            continue
         runs.write_metrics(run.run_dir, rows)
         if board is not None:
-            for key, value in row.items():
+            for key, value in rows[-1].items():
                 if key not in ("epoch", "env_steps") and isinstance(value, int | float):
                     board.add_scalar(key, value, global_step=stats.env_steps)
             board.flush()
         if on_epoch is not None:
-            on_epoch(row)
+            on_epoch(rows[-1])
         if run.budget.met(test_success):
             break
     if board is not None:

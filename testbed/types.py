@@ -69,10 +69,20 @@ class Budget:
     """stop at the first epoch end at or past this many env steps"""
     success: float | None = None
     """also stop at the first epoch whose test success is >= this (`--until`)"""
+    eval_every: int | None = None
+    """test at the first epoch end at or past every multiple of this many env steps (and at the last epoch);
+    None: after every epoch. Epochs that spend no env steps (bc) test every epoch"""
 
     def met(self, test_success: float) -> bool:
         """Whether an epoch's test success ends the run early (`--until`)."""
         return self.success is not None and test_success >= self.success
+
+    def due(self, env_steps: int, last_tested: int) -> bool:
+        """Whether the epoch ending at env_steps tests, the previous test having been at last_tested env steps
+        (0 if none): every epoch without eval_every, else once env_steps reaches the next multiple of it."""
+        if self.eval_every is None or env_steps == 0:
+            return True
+        return env_steps >= (last_tested // self.eval_every + 1) * self.eval_every
 
     def reached(self, epoch: int, env_steps: int) -> bool:
         return (self.epochs is not None and epoch >= self.epochs) or (
