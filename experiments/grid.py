@@ -32,8 +32,8 @@ def pretrain_dir(report_dir: Path, task: str, row: str, seed: int) -> Path:
 
 
 def cells(preset: Preset) -> list[tuple[str, str, int]]:
-    """(task, row, seed) in the listed order: task by task, seed by seed, row by row."""
-    return [(t, a, s) for t in preset.tasks for s in preset.seeds for a in preset.agents]
+    """(task, row, seed) in the listed order: task by task, row by row, seed by seed."""
+    return [(t, a, s) for t in preset.tasks for a in preset.agents for s in preset.seeds]
 
 
 def demo_expert(task: str) -> str:

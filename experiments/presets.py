@@ -70,7 +70,7 @@ class Preset:
     """rows too slow for the task's budget and the env steps they stop at (the report marks them)"""
     order: str = "longest"
     """which cells start first: longest (the dearest first: the grid ends soonest) or listed (task by task,
-    seed by seed, row by row: a grid stopped part way holds whole tasks)"""
+    row by row, seed by seed: a grid stopped part way holds whole rows and tasks)"""
 
     def task_steps(self, task: str) -> int:
         """The task's budget in env steps."""
