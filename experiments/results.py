@@ -36,7 +36,10 @@ class Curve:
     wall_s: np.ndarray
     cpus: int
     finished: bool
-    pretrain_wall_s: float = 0.0
+    cpu_s: np.ndarray | None = None
+    """(n,) the process's CPU seconds, where the run logged them and stepped its envs in-process"""
+    pretrain_cpu_s: float = 0.0
+    """CPU seconds of the run it started from (bc pretraining)"""
 
     @property
     def final(self) -> float:
@@ -46,9 +49,12 @@ class Curve:
         return stats.steps_to(level, self.steps, self.success)
 
     def cpu_hours(self, upto: float | None = None) -> float:
-        """CPU-hours spent to the evaluation at env steps `upto` (default: the whole run), pretraining included."""
+        """CPU-hours spent to the evaluation at env steps `upto` (default: the whole run), pretraining included:
+        the process's CPU seconds where the run logged them, else its wall time x the CPUs it kept busy."""
         i = len(self.steps) - 1 if upto is None else int(np.flatnonzero(self.steps >= upto)[0])
-        return (float(self.wall_s[i]) + self.pretrain_wall_s) * self.cpus / 3600.0
+        if self.cpu_s is not None:
+            return (float(self.cpu_s[i]) + self.pretrain_cpu_s) / 3600.0
+        return (float(self.wall_s[i]) + self.pretrain_cpu_s) * self.cpus / 3600.0
 
     def hours_to(self, level: float = THRESHOLD) -> float | None:
         at = self.steps_to(level)
@@ -105,8 +111,10 @@ def _curve(seed: int, rows: list[dict[str, Any]], column: str, config: dict[str,
         return None
     success = np.array([float(r[column]) for r in kept])
     finished = bool(config.get("finished", int(rows[-1]["env_steps"]) >= budget))  # runs before the flag: steps
+    in_process = int(config.get("train", {}).get("n_workers", 1)) == 0
+    cpu = np.array([float(r["cpu_s"]) for r in kept]) if in_process and all("cpu_s" in r for r in kept) else None
     return Curve(seed, np.array([float(r["env_steps"]) for r in kept]), success,
-                 np.array([float(r.get("wall_s", 0.0)) for r in kept]), _cpus(config), finished)
+                 np.array([float(r.get("wall_s", 0.0)) for r in kept]), _cpus(config), finished, cpu)
 
 
 def load(preset: Preset, report_dir: Path) -> list[Group]:
@@ -122,7 +130,7 @@ def load(preset: Preset, report_dir: Path) -> list[Group]:
             curve = _curve(seed, rows, view.column, config, budget) if rows else None
             if curve is not None and row.pretrain is not None:
                 pre = _metrics(pretrain_dir(report_dir, task, name, seed))
-                curve.pretrain_wall_s = float(pre[-1]["wall_s"]) if pre else 0.0
+                curve.pretrain_cpu_s = float(pre[-1].get("cpu_s", pre[-1]["wall_s"])) if pre else 0.0
             if curve is not None:
                 group.curves.append(curve)
     out = list(groups.values())
@@ -157,6 +165,8 @@ def hold_stopped(group: Group, until: float) -> None:
         c.steps = np.concatenate([c.steps, extra])
         c.success = np.concatenate([c.success, np.full(extra.size, c.success[-1])])
         c.wall_s = np.concatenate([c.wall_s, np.full(extra.size, c.wall_s[-1])])
+        if c.cpu_s is not None:
+            c.cpu_s = np.concatenate([c.cpu_s, np.full(extra.size, c.cpu_s[-1])])
 
 
 def changed_fields(config: dict[str, Any]) -> dict[str, Any]:

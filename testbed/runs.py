@@ -2,7 +2,8 @@
 
 runs/<task>__<agent>__<seed>__<timestamp>/
   config.json    resolved config, package versions, git commit
-  metrics.csv    one row per epoch: epoch, env_steps, wall_s, test_success_rate, test_return,
+  metrics.csv    one row per test (every epoch, or every eval_every env steps): epoch, env_steps, wall_s,
+                 cpu_s (the process's CPU seconds: robust to a busy machine), test_success_rate, test_return,
                  train_success_rate, then train_return and the losses
   checkpoint.pt  everything needed to continue: agent, collector streams, RNGs, metric rows
 """
@@ -29,7 +30,7 @@ import torch
 
 from testbed.errors import UserError
 
-METRIC_COLUMNS = ["epoch", "env_steps", "wall_s", "test_success_rate", "test_return", "train_success_rate"]
+METRIC_COLUMNS = ["epoch", "env_steps", "wall_s", "cpu_s", "test_success_rate", "test_return", "train_success_rate"]
 """The fixed leading columns; train_return and the agent's losses follow in name order."""
 PACKAGES = ["manipulation-testbed", "torch", "mujoco", "gymnasium", "gymnasium-robotics", "numpy", "minari", "casadi"]
 

@@ -297,18 +297,19 @@ def load_agent(run: Run, agent: Any, state: dict[str, Any], label: str) -> None:
 def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, Any] | None,
             on_epoch: OnEpoch | None) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
-    wall_before = 0.0
+    wall_before = cpu_before = 0.0
     if checkpoint is not None:
         collector.load_state_dict(checkpoint["collector"])
         torch.set_rng_state(checkpoint["torch_rng"])
         if "cuda_rng" in checkpoint and torch.cuda.is_available():  # the noise drawn with randn_like on a GPU
             torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
         rows, wall_before = checkpoint["metrics"], float(checkpoint["wall_s"])
+        cpu_before = float(checkpoint.get("cpu_s", 0.0))  # 0: a checkpoint from before cpu_s was kept
         runs.write_metrics(run.run_dir, rows)
         if any(run.budget.met(r["test_success_rate"]) for r in rows):  # its first such epoch is already there
             return rows
     board = scalars_writer(run, rows)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for stats in agent.learn(collector, run.budget):
         last_tested = int(rows[-1]["env_steps"]) if rows else 0
         last = run.budget.reached(stats.epoch, stats.env_steps)
@@ -316,17 +317,18 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
         if tested:
             test_success, test_return = evaluate(agent, collector, run.train_cfg.n_test)
             wall = wall_before + time.perf_counter() - start
+            cpu = cpu_before + time.process_time() - cpu_start
             rows.append({
-                "epoch": stats.epoch, "env_steps": stats.env_steps, "wall_s": round(wall, 3),
+                "epoch": stats.epoch, "env_steps": stats.env_steps, "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
                 "test_success_rate": test_success, "test_return": test_return,
                 "train_success_rate": stats.train_success_rate, "train_return": stats.train_return,
                 **stats.losses,
             })
-        wall = wall_before + time.perf_counter() - start
+        wall, cpu = wall_before + time.perf_counter() - start, cpu_before + time.process_time() - cpu_start
         runs.save_checkpoint(run.run_dir, {
             "format": 1, "task": run.task.name, "agent_name": run.spec.name,
             "agent": agent.state_dict(), "collector": collector.state_dict(),
-            "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall,
+            "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall, "cpu_s": cpu,
             **({"cuda_rng": torch.cuda.get_rng_state_all()} if torch.cuda.is_initialized() else {}),
         })
         if not tested:  # the epoch's checkpoint is written; its row comes with the next test
