@@ -14,6 +14,8 @@ from testbed.errors import UserError
 from testbed.registry import COMMANDS, get_agent
 from testbed.registry import PRESETS as REGISTERED
 
+CLI_STEPS = 100_000
+"""env steps per run of a command-line grid without --steps"""
 DEMO_EPISODES = 100
 """scripted demos a command-line grid collects per task when one of its agents learns from demos"""
 
@@ -31,8 +33,9 @@ def choose_grid(preset: str, grid: Path | None, tasks: str | None, agents: str |
         if epochs is not None:
             raise UserError("a grid's budget is env steps, the same for every row whatever its epoch size: give "
                             "--steps N instead of --epochs")
-        if steps is None or steps < 1:
-            raise UserError(f"a command-line grid needs --steps N >= 1 (env steps per run), got {steps}")
+        steps = CLI_STEPS if steps is None else steps
+        if steps < 1:
+            raise UserError(f"--steps must be >= 1 (env steps per run), got {steps}")
         names = [parse_row(a) for a in agents.split(",") if a]
         takes_demos = any("demos" in {f.name for f in fields(get_agent(p.agent).config_cls)}
                           for r in names for p in (r, r.pretrain) if p is not None)
@@ -43,8 +46,17 @@ def choose_grid(preset: str, grid: Path | None, tasks: str | None, agents: str |
         chosen = PRESETS[preset]
     else:
         raise UserError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)} (or --grid FILE)")
-    if overrides:
-        chosen = replace(chosen, overrides=chosen.overrides + tuple(overrides))
+    tests = [o for o in overrides if o.startswith("n_test=")]
+    if tests:  # the command line's n_test=N is the grid's, for every row alike
+        try:
+            chosen = replace(chosen, n_test=int(tests[-1].split("=", 1)[1]))
+        except ValueError:
+            raise UserError(f"{tests[-1]}: n_test is a number of test episodes >= 1") from None
+        if chosen.n_test < 1:
+            raise UserError(f"{tests[-1]}: n_test is a number of test episodes >= 1")
+    rest = tuple(o for o in overrides if not o.startswith("n_test="))
+    if rest:
+        chosen = replace(chosen, overrides=chosen.overrides + rest)
     return chosen
 
 

@@ -21,7 +21,7 @@ def write_report(preset: Preset, report_dir: Path) -> None:
     groups = load(preset, report_dir)
     write_results(groups, report_dir)
     lines = [f"# Comparison: preset `{preset.name}`", "", preset.summary, ""]
-    lines += answer(groups, preset) + protocol(preset) + leaderboard(groups, preset)
+    lines += answer(groups, preset) + protocol(groups, preset) + leaderboard(groups, preset)
     lines += aggregate(groups, preset) + improvement(groups, preset) + thesis_section(groups, preset)
     lines += row_settings(groups, preset)
     lines += ["", "## Figures", "",
@@ -54,6 +54,17 @@ def _note(g: Group, preset: Preset) -> str:
     return "; ".join(notes)
 
 
+def _reached(g: Group, s: dict[str, float | None], kind: str) -> str:
+    """The IQM [interval] of env steps or CPU-hours to THRESHOLD; where the IQM is 'never', how many seeds got
+    there; '-' for a row with fewer than 3 evaluations (no sustained level can be read)."""
+    if all(len(c.steps) < 3 for c in g.done):
+        return "- (too few tests)"
+    if s["iqm"] is not None:
+        return fmt_interval(s, kind)
+    hits = sum(c.steps_to() is not None for c in g.done)
+    return "not within budget" + (f" ({hits} of {len(g.done)} seeds got there)" if hits else "")
+
+
 def leaderboard(groups: list[Group], preset: Preset) -> list[str]:
     """Per task: every row's final success, env steps and CPU-hours to a sustained 0.9, CPU-hours per run."""
     lines = ["", "## Leaderboard", "",
@@ -70,8 +81,8 @@ def leaderboard(groups: list[Group], preset: Preset) -> list[str]:
                 continue
             hours = g.cpu_hours()
             lines.append(f"| {task} | {g.view.label} | {g.view.family} | {_seeds(g, preset)} | "
-                         f"{fmt_interval(g.final(), 'success', '-')} | {fmt_interval(g.steps_to(), 'steps')} | "
-                         f"{fmt_interval(g.hours_to(), 'hours')} | {'-' if hours is None else f'{hours:.2f}'} | "
+                         f"{fmt_interval(g.final(), 'success', '-')} | {_reached(g, g.steps_to(), 'steps')} | "
+                         f"{_reached(g, g.hours_to(), 'hours')} | {'-' if hours is None else f'{hours:.2f}'} | "
                          f"{_note(g, preset)} |")
     if any("(!)" in line for line in lines):
         lines += ["", "(!) fewer than 3 finished seeds: the interval is not to be trusted."]
@@ -106,17 +117,14 @@ def answer(groups: list[Group], preset: Preset) -> list[str]:
                " (read off the rows finished so far; the tables below say which are incomplete)") + "."]
 
 
-def protocol(preset: Preset) -> list[str]:
-    from experiments.grid import eval_every
-
+def protocol(groups: list[Group], preset: Preset) -> list[str]:
+    """The protocol as the runs' own config.json files record it: budget, test interval, test episodes."""
     lines = ["", "## Protocol", "", "| task | env | reward | budget (env steps) | a test every | test episodes |",
              "|---|---|---|---|---|---|"]
     for task in preset.tasks:
         t = TASKS[task]
-        try:
-            every = f"{eval_every(preset, task):,}"
-        except Exception:  # a report of an older grid whose rows no longer resolve: the files still read
-            every = "?"
+        recorded = {(g.config.get("budget") or {}).get("eval_every") for g in groups if g.task == task and g.config}
+        every = ", ".join(f"{e:,}" if e else "every epoch" for e in sorted(recorded, key=lambda e: e or 0)) or "-"
         lines.append(f"| {task} | {t.env_id} | {t.reward_type} | {preset.task_steps(task):,} | {every} | "
                      f"{preset.n_test} |")
     lines += ["", f"Seeds {list(preset.seeds)}. Every row of a task trains the same env steps, is tested at the "

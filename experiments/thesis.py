@@ -41,7 +41,8 @@ def thesis_section(groups: list[Group], preset: Preset) -> list[str]:
     lines = ["", "## Beside the seed thesis", "",
              "The thesis: one run, the maximum single test reading (10 episodes) over 350 epochs (7M env steps on "
              "Fetch, 14M on the Hand) and when it first came. Ours: the final success (mean of the last 3 "
-             "evaluations of 20 episodes, IQM over seeds) and the env steps to a sustained 0.9 within our budget; "
+             f"evaluations of {preset.n_test} episodes, IQM over seeds) and the env steps to a sustained 0.9 within "
+             "our budget; "
              "our maximum single reading (median over seeds) for a like-for-like look.", "",
              "| task | agent | thesis max reading (at ~env steps) | our row | our budget | our final success | "
              f"our env steps to {THRESHOLD} | our max single reading |", "|---|---|---|---|---|---|---|---|"]

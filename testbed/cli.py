@@ -215,8 +215,9 @@ def compare(
     tasks: str | None = typer.Option(None, help="a grid from the command line: comma-separated tasks"),
     agents: str | None = typer.Option(None, help="with --tasks: comma-separated agents"),
     seeds: str = typer.Option("0", help="with --tasks: seeds, e.g. 0-4 or 0,3,7"),
-    steps: int | None = typer.Option(None, help="with --tasks: env steps per run"),
-    epochs: int | None = typer.Option(None, help="with --tasks: epochs per run (default 50 unless --steps)"),
+    steps: int | None = typer.Option(None, help="with --tasks: env steps per run, the same for every row "
+                                     "(default 100,000)"),
+    epochs: int | None = typer.Option(None, help="not taken: a grid's budget is env steps (--steps)"),
     out: Path | None = typer.Option(None, help="report folder (default reports/<grid>); an existing one is resumed"),
     jobs: int = typer.Option(0, help="runs in parallel (0 = one per core; with --address the cluster decides)"),
     backend: str = typer.Option("local", help="local (one process per cell) or ray (pip install -e '.[ray]')"),

@@ -1,6 +1,7 @@
 """`testbed compare` end to end on the smoke preset: report, plot, results; a rerun resumes."""
 
 import csv
+import json
 
 from tests.helpers import cli
 
@@ -12,11 +13,11 @@ def test_compare_smoke_writes_report_and_resumes(tmp_path):
     counts = [line.split()[1:4:2] for line in res.stdout.splitlines() if line.startswith("cells:")]
     assert counts[-1][0] == "2/2" and all(int(running) <= 2 for _, running in counts), res.stdout  # 2 jobs
     md = (out / "report.md").read_text()
-    assert "| ddpg_her |" in md and "| ppo |" in md and "steps to 0.9" in md
+    assert "| FetchReach | ddpg_her | model-free |" in md and "| FetchReach | ppo |" in md and "env steps to 0.9" in md
     assert (out / "success.png").stat().st_size > 5000
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert {r["agent"] for r in rows} == {"ddpg_her", "ppo"}
+    assert {r["agent"] for r in rows} == {"ddpg_her", "ppo"} and {r["finished"] for r in rows} == {"True"}
     before = (out / "runs" / "FetchReach__ddpg_her__0" / "metrics.csv").read_text()
     res = cli("compare", "--preset", "smoke", "--out", str(out), timeout=600)
     assert res.returncode == 0, res.stderr
@@ -36,7 +37,7 @@ def test_command_line_and_file_grids_dry_run(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "20 cells" in res.stdout and "CPU-hours" in res.stdout and not (tmp_path / "r").exists()
     grid = tmp_path / "mine.toml"
-    grid.write_text('tasks = ["FetchReach"]\nagents = ["ddpg_her"]\nseeds = [0, 1, 2]\nepochs = 4\n')
+    grid.write_text('tasks = ["FetchReach"]\nagents = ["ddpg_her"]\nseeds = [0, 1, 2]\nsteps = 4000\n')
     res = cli("compare", "--grid", str(grid), "--dry-run")
     assert res.returncode == 0 and "3 cells" in res.stdout, res.stderr
     listed = cli("compare", "--list").stdout
@@ -55,7 +56,7 @@ def test_bad_grids_get_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("tasks = [FetchReach\n")
     _assert_clean_error(cli("compare", "--grid", str(bad)), "not valid TOML")
-    bad.write_text('tasks = ["FetchReach"]\nagents = ["ddpg_her"]\nepochs = 1\ncolour = "red"\n')
+    bad.write_text('tasks = ["FetchReach"]\nagents = ["ddpg_her"]\nsteps = 1\ncolour = "red"\n')
     _assert_clean_error(cli("compare", "--grid", str(bad)), "unknown field(s) colour")
     bad.write_text('tasks = ["FetchReach"]\nagents = ["ddpg_her"]\n')
     _assert_clean_error(cli("compare", "--grid", str(bad)), "give a budget")
@@ -64,3 +65,38 @@ def test_bad_grids_get_one_line(tmp_path):
     _assert_clean_error(cli("compare", "--grid", str(tmp_path / "missing.toml")), "cannot read")
     (tmp_path / "file").write_text("x")
     _assert_clean_error(cli("compare", "--preset", "smoke", "--out", str(tmp_path / "file")), "is a file")
+
+
+def test_rows_with_sets_aids_and_pretraining_run_under_one_protocol(tmp_path):
+    """bc, bc then ddpg_her, and ddpg_her@baselines in one grid: every RL row tests at the same env steps with
+    the same episodes; the fine-tuned row starts from its own bc run; `testbed report` rewrites the same report."""
+    grid = tmp_path / "rows.toml"
+    grid.write_text('tasks = ["FetchReach"]\n'
+                    'agents = ["bc", "bc>ddpg_her+n_cycles=2", "ddpg_her@baselines+n_cycles=2"]\n'
+                    'seeds = [0]\nsteps = 400\nn_test = 2\ndemo_episodes = 10\norder = "listed"\n')
+    out = tmp_path / "report"
+    res = cli("compare", "--grid", str(grid), "--out", str(out), timeout=600)
+    assert res.returncode == 0, res.stderr
+    runs_dir = out / "runs"
+    tuned, plain = runs_dir / "FetchReach__bc_then_ddpg_her_with_n_cycles=2__0", \
+        runs_dir / "FetchReach__ddpg_her@baselines_with_n_cycles=2__0"
+    pre = runs_dir / "FetchReach__bc_then_ddpg_her_with_n_cycles=2__0__pretrain"
+    configs = {p: json.loads((p / "config.json").read_text()) for p in (tuned, plain, pre)}
+    assert configs[tuned]["init_from"] == str(pre) and configs[pre]["agent"] == "bc"
+    assert all(c["finished"] and c["train"]["n_test"] == 2 for c in configs.values())
+    steps = [[r["env_steps"] for r in csv.DictReader(open(p / "metrics.csv"))] for p in (tuned, plain)]
+    assert steps[0] == steps[1] == ["200", "400"]  # the same test points: the lcm of the rows' 200-step epochs
+    md = (out / "report.md").read_text()
+    assert "| FetchReach | bc>ddpg_her+n_cycles=2 | rl+demos |" in md and "after bc pretraining" in md
+    assert "| ddpg_her@baselines+n_cycles=2 | ddpg_her | baselines | n_cycles=2, n_test=2 |" in md
+    before = {f: (out / f).read_bytes() for f in ("report.md", "results.csv")}
+    res = cli("report", str(out))
+    assert res.returncode == 0, res.stderr
+    assert {f: (out / f).read_bytes() for f in before} == before
+    from tests.cli.test_bad_input import _assert_clean_error
+
+    _assert_clean_error(cli("report", str(tmp_path)), "is not a compare report")
+    _assert_clean_error(cli("compare", "--tasks", "FetchReach", "--agents", "ddpg_her@fast", "--steps", "100",
+                            "--dry-run"), "has no settings set 'fast'")
+    _assert_clean_error(cli("compare", "--tasks", "FetchReach", "--agents", "ddpg_her", "--epochs", "3"),
+                        "give --steps N instead of --epochs")

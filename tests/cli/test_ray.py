@@ -30,7 +30,7 @@ def test_a_three_seed_grid_through_ray_survives_a_killed_worker(tmp_path):
     the cell, which resumes from its checkpoint, so every cell ends with epochs 1..N, each once."""
     out = tmp_path / "report"
     proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "compare", "--backend", "ray", "--tasks",
-                             "FetchReach", "--agents", "ddpg_her", "--seeds", "0-2", "--epochs", str(EPOCHS),
+                             "FetchReach", "--agents", "ddpg_her", "--seeds", "0-2", "--steps", str(EPOCHS * 400),
                              "n_cycles=4", "n_test=2", "--out", str(out), "--jobs", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
                             env={**os.environ, "COLUMNS": "200"})
@@ -56,7 +56,7 @@ def test_a_three_seed_grid_through_ray_survives_a_killed_worker(tmp_path):
 
 
 def test_ray_bad_input_gets_one_line(tmp_path):
-    base = ("compare", "--tasks", "FetchReach", "--agents", "ddpg_her", "--epochs", "1", "--out", str(tmp_path / "r"))
+    base = ("compare", "--tasks", "FetchReach", "--agents", "ddpg_her", "--steps", "1000", "--out", str(tmp_path / "r"))
     _assert_clean_error(cli(*base, "--backend", "slurm"), "unknown backend 'slurm'; valid backends: local, ray")
     _assert_clean_error(cli(*base, "--backend", "ray", "--address", "127.0.0.1:1"), "no Ray cluster answers")
     _assert_clean_error(cli(*base, "--backend", "ray", "--address", "head-node"), "is not HOST:PORT")

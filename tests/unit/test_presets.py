@@ -1,48 +1,111 @@
-"""Every compare preset resolves into valid runs; per-agent overrides reach only their agents."""
+"""Every compare preset resolves into valid runs under one protocol: per task the same budget, the same
+evaluation points and test episodes, and plain start states unless a row's name says otherwise."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from experiments.grid import _overrides, cells
-from experiments.presets import PRESETS
-from testbed.train import resolve
+from experiments.grid import _resolve, cells, check_cells, eval_every
+from experiments.presets import PRESETS, make_grid
+from experiments.rows import AIDS, parse_row
+from testbed.errors import UserError
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_every_cell_of_every_preset_resolves(name):
     preset = PRESETS[name]
-    for task, agent, seed in cells(preset):
-        run = resolve(task, agent, seed, _overrides(preset, 2, task, agent), preset.budget(), Path("unused"))
-        for override in preset.agent_overrides.get(agent, ()):
+    check_cells(preset)
+    for task, row, seed in cells(preset):
+        run = _resolve(preset, task, row, seed, Path("unused"), 2)
+        for override in preset.agent_overrides.get(row, ()):
             key, value = override.split("=", 1)
             assert str(getattr(run.agent_cfg, key)) == value
 
 
-def test_agent_overrides_apply_to_their_agents_only():
-    preset = PRESETS["families"]
-    assert preset.agent_overrides, "the families preset splits the MPC agents' budget differently"
-    agent = next(iter(preset.agent_overrides))
-    other = next(a for a in preset.agents if a not in preset.agent_overrides)
-    assert set(preset.agent_overrides[agent]) <= set(_overrides(preset, 2, preset.tasks[0], agent))
-    assert not set(preset.agent_overrides[agent]) & set(_overrides(preset, 2, preset.tasks[0], other))
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_no_preset_gives_two_rows_of_a_task_another_budget_evaluation_or_start(name):
+    """The benchmark's contract: a settings set may change how a row learns, never its budget, its test
+    points, its test episodes or its training starts (an aid must be in the row's name)."""
+    preset = PRESETS[name]
+    for task in preset.tasks:
+        every = eval_every(preset, task)
+        seen = set()
+        for row in preset.agents:
+            run = _resolve(preset, task, row, preset.seeds[0], Path("unused"), 2, every)
+            steps = run.budget.env_steps
+            assert steps == preset.task_steps(task) or (row in preset.stop_early and steps < preset.task_steps(task))
+            epoch = run.spec.epoch_steps(run.task, run.agent_cfg, run.train_cfg.n_envs)
+            assert epoch == 0 or every % epoch == 0, (task, row, epoch, every)  # tests land on the same env steps
+            named = {o.split("=", 1)[0] for o in parse_row(row).overrides}
+            starts = tuple(getattr(run.train_cfg, k, getattr(run.agent_cfg, k, v)) if k not in named else v
+                           for k, v in AIDS.items())
+            side = getattr(run.agent_cfg, "side_test", preset.n_test)
+            seen.add((run.budget.eval_every, run.train_cfg.n_test, side, starts))
+        assert seen == {(every, preset.n_test, preset.n_test, tuple(AIDS.values()))}, (name, task, seen)
 
 
-@pytest.mark.parametrize("name", ["families", "families-manipulation", "thesis"])
+def test_a_tuned_set_cannot_change_the_test_or_the_starts():
+    """ddpg_her's tuned set gives PickAndPlace grasped starts and 20 test episodes: in a grid of 5 test
+    episodes both give way, unless the row names the aid."""
+    rows = ["ddpg_her@tuned", "ddpg_her@tuned+grasp_starts=0.5"]
+    grid = make_grid("g", {"tasks": ["FetchPickAndPlace"], "agents": rows, "steps": 20000, "n_test": 5})
+    plain, aided = (_resolve(grid, "FetchPickAndPlace", r, 0, Path("u"), 2) for r in grid.agents)
+    assert plain.settings == "tuned" and "grasp_starts=0.5" in plain.settings_applied  # the set asks for it...
+    assert plain.train_cfg.grasp_starts == 0.0 and plain.train_cfg.n_test == 5  # ...the grid's protocol wins
+    assert aided.train_cfg.grasp_starts == 0.5 and aided.train_cfg.n_test == 5
+
+
+def test_budgets_are_env_steps_whatever_the_epoch():
+    grid = make_grid("g", {"tasks": ["FetchPush"], "agents": ["ddpg_her@baselines", "ddpg_her@tuned", "ppo"],
+                           "steps": 100000})
+    assert eval_every(grid, "FetchPush") == 10000  # lcm of 5,000 (one worker), 10,000 (two) and 5,000 (ppo)
+    budgets = {_resolve(grid, "FetchPush", r, 0, Path("u"), 2).budget.env_steps for r in grid.agents}
+    assert budgets == {100000}
+    with pytest.raises(UserError, match="write steps = N instead of epochs"):
+        make_grid("g", {"tasks": ["FetchPush"], "agents": ["ppo"], "epochs": 5})
+    bad = make_grid("g", {"tasks": ["FetchPush"], "agents": ["ddpg_her@tuned"], "steps": 100000, "eval_every": 5000})
+    with pytest.raises(UserError, match="not a multiple of the epoch of ddpg_her@tuned"):
+        check_cells(bad)
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"agents": ["ddpg_her", "ddpg_her"]}, "names ddpg_her twice"),
+    ({"tasks": ["FetchPush", "FetchPush"]}, "names FetchPush twice"),
+    ({"tasks": []}, "tasks is empty"),
+    ({"agent_overrides": {"her_bc": ["n_step=3"]}}, "agent_overrides names her_bc, not a row"),
+    ({"stop_early": {"ppo": 100}}, "stop_early names ppo, not a row"),
+    ({"overrides": ["n_test=5"]}, "the test episodes are the grid's"),
+    ({"order": "random"}, "order must be one of"),
+    ({"steps": {"FetchPush": 0}}, "steps must be an integer >= 1"),
+])
+def test_bad_grids_are_one_line(data, message):
+    with pytest.raises(UserError, match=message):
+        make_grid("g", {"tasks": ["FetchPush"], "agents": ["ddpg_her"], "steps": 1000, **data})
+
+
+@pytest.mark.parametrize("name", ["families", "families-manipulation", "thesis", "manipulation"])
 def test_the_mission_presets_have_three_seeds(name):
     """The presets that answer the mission's questions report statistics over seeds: at least 3 each."""
     assert len(PRESETS[name].seeds) >= 3
 
 
+def test_the_benchmark_has_every_row_the_issue_names():
+    preset = PRESETS["manipulation"]
+    assert set(preset.tasks) == {"FetchPush", "FetchPickAndPlace", "FetchSlide", "HandManipulateBlockRotateZ"}
+    agents = {parse_row(r).agent for r in preset.agents}
+    assert {"ddpg", "ddpg_her", "ppo", "td3_her", "mpc_ensemble", "mpc_value", "mpc_oracle", "bc", "her_bc",
+            "ddpgfd", "rlpd", "dapg"} <= agents
+    assert "bc>ddpg_her@finetune" in preset.agents and preset.task_steps("FetchPush") >= 300000
+
+
 def test_a_cells_hours_left_count_only_the_env_steps_its_folder_has_not_reached(tmp_path):
     """The resumed grid's ETA weights: all of a fresh cell, the unfinished part of a half-done one, none of a
     cell already at the preset's `until`."""
-    from dataclasses import replace
-
     from experiments.estimate import cpu_hours, hours_left
     from testbed import runs
 
-    preset = replace(PRESETS["families"], steps=20_000, until=0.9)
+    preset = replace(PRESETS["families"], steps={"*": 20_000}, until=0.9)
     task, agent = "FetchReach", "ddpg_her"
     full = hours_left(preset, task, agent, 0, tmp_path / "absent")
     assert full == pytest.approx(cpu_hours(20_000, task, agent)) and full > 0

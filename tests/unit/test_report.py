@@ -1,95 +1,113 @@
-"""The report's statistics columns and tables on a small grid of hand-written runs."""
+"""The report's figures and tables on a small grid of hand-written runs, read as the benchmark reads them."""
 
 import csv
+import json
 
 import numpy as np
 import pytest
 
 from experiments.grid import cell_dir
 from experiments.presets import make_grid
-from experiments.report import hold_stopped, write_report
+from experiments.report import write_report
+from experiments.results import changed_fields, load
 from testbed import runs
 from testbed.errors import UserError
-from testbed.types import Budget
 
 
-def _fake_run(run_dir, success):
+def _fake_run(run_dir, success, agent="ddpg_her", every=1000, finished=True, extra=None, **config):
     run_dir.mkdir(parents=True)
-    rows = [{"epoch": i + 1, "env_steps": 1000 * (i + 1), "wall_s": float(i), "test_success_rate": s,
-             "test_return": -10.0, "train_success_rate": s} for i, s in enumerate(success)]
+    rows = [{"epoch": i + 1, "env_steps": every * (i + 1), "wall_s": 10.0 * (i + 1), "cpu_s": 36.0 * (i + 1),
+             "test_success_rate": s, "test_return": -10.0, "train_success_rate": s, **(extra or {})}
+            for i, s in enumerate(success)]
     runs.write_metrics(run_dir, rows)
+    cfg = {"task": "FetchReach", "agent": agent, "seed": 0, "train": {"n_workers": 0, "torch_threads": 1},
+           "agent_config": {}, "settings": "tuned", "finished": finished, **config}
+    (run_dir / "config.json").write_text(json.dumps(cfg))
 
 
-def test_report_gives_iqm_intervals_seed_counts_and_improvement(tmp_path):
-    grid = make_grid("t", {"tasks": ["FetchReach", "FetchPush"], "agents": ["ddpg_her", "her_bc"],
-                           "seeds": "0-2", "epochs": 3, "improvement": ["her_bc", "ddpg_her"]})
-    curves = {"ddpg_her": [[0.0, 0.5, 0.6], [0.0, 0.2, 0.3], [0.1, 0.9, 0.95]],
-              "her_bc": [[0.5, 0.9, 1.0], [0.6, 0.95, 1.0], [0.4, 1.0, 1.0]]}
+CURVES = {"ddpg_her": [[0.0, 0.5, 0.6, 0.6], [0.0, 0.2, 0.3, 0.3], [0.1, 0.9, 0.95, 0.95]],
+          "her_bc": [[0.5, 0.9, 1.0, 1.0], [0.6, 0.95, 1.0, 0.9], [0.4, 1.0, 1.0, 1.0]]}
+
+
+def _grid(tmp_path, **more):
+    grid = make_grid("t", {"tasks": ["FetchReach", "FetchPush"], "agents": ["ddpg_her", "her_bc"], "seeds": "0-2",
+                           "steps": 4000, "improvement": ["her_bc", "ddpg_her"], **more})
     for task in grid.tasks:
         for agent in grid.agents:
             for seed in grid.seeds:
-                _fake_run(cell_dir(tmp_path, task, agent, seed), curves[agent][seed])
+                _fake_run(cell_dir(tmp_path, task, agent, seed), CURVES[agent][seed], agent=agent)
+    return grid
+
+
+def test_report_reads_sustained_figures_with_intervals_and_improvement(tmp_path):
+    grid = _grid(tmp_path)
     _fake_run(cell_dir(tmp_path, "FetchPush", "her_bc", 9), [0.0, 0.0, 0.0])  # not a cell: ignored
     write_report(grid, tmp_path)
     with open(tmp_path / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert {"task", "agent", "seed", "final_test_success", "steps_to_0.9"} <= set(rows[0])  # columns users parse
+    assert {"task", "row", "agent", "seed", "final_test_success", "steps_to_0.9", "cpu_hours"} <= set(rows[0])
     ddpg = [r for r in rows if r["agent"] == "ddpg_her" and r["task"] == "FetchReach"]
-    assert all(r["n_seeds"] == "3.0" for r in ddpg)
-    assert float(ddpg[0]["final_iqm"]) == pytest.approx(np.mean([0.6, 0.3, 0.95]))  # 3 seeds: no cut
+    assert all(r["n_seeds"] == "3" for r in ddpg)
+    finals = [np.mean(c[-3:]) for c in CURVES["ddpg_her"]]  # the mean of the last 3 evaluations
+    assert float(ddpg[0]["final_iqm"]) == pytest.approx(np.mean(finals))  # 3 seeds: the IQM cuts nothing
     assert float(ddpg[0]["final_ci_lo"]) <= float(ddpg[0]["final_iqm"]) <= float(ddpg[0]["final_ci_hi"])
-    assert ddpg[0]["steps_to_0.9_iqm"] == ""  # two seeds never reach 0.9: the IQM is 'never'
-    her = next(r for r in rows if r["agent"] == "her_bc")
-    assert float(her["steps_to_0.9_iqm"]) == pytest.approx(2000.0)
+    assert ddpg[2]["steps_to_0.9"] == "2000.0" and ddpg[0]["steps_to_0.9"] == ""  # sustained from 2k; never
+    assert float(ddpg[2]["max_single_reading"]) == 0.95 and float(ddpg[0]["cpu_hours"]) == pytest.approx(0.04)
+    her = [r for r in rows if r["agent"] == "her_bc" and r["task"] == "FetchReach"]
+    assert [r["steps_to_0.9"] for r in her] == ["2000.0", "2000.0", "2000.0"]
     md = (tmp_path / "report.md").read_text()
-    assert "| her_bc | ddpg_her | 1.00 |" in md  # her_bc's final success beats every ddpg_her seed
-    assert "not reached" in md and "Aggregate over tasks" in md and "(!)" not in md
-    assert "it is the plain mean" in md  # 3 seeds: the IQM says so
-    assert (tmp_path / "profiles.png").stat().st_size > 3000 and (tmp_path / "success.png").exists()
+    assert "| FetchReach | her_bc | rl+demos | 3 | 0.97 [0.95, 1.00] | 2k [2k, 2k] |" in md
+    assert "| ddpg_her | model-free | 3 | 0.59 [0.27, 0.93] | not within budget (1 of 3 seeds got there) |" in md
+    assert "| all tasks | her_bc | ddpg_her | 1.00 [1.00, 1.00] |" in md  # every her_bc run beats every ddpg_her run
+    assert "## The answer" in md and "FetchReach her_bc (rl+demos, 0.97)" in md
+    assert "## Beside the seed thesis" in md and "| FetchPush | DDPG+HER | 1.00 (2.2M) | ddpg_her |" in md
+    for stem in ("success", "profiles"):
+        for ext in ("png", "svg", "pdf"):
+            assert (tmp_path / f"{stem}.{ext}").stat().st_size > 3000
 
 
-def test_report_warns_under_three_seeds(tmp_path):
-    grid = make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "seeds": [0, 1], "epochs": 2})
-    for seed in grid.seeds:
-        _fake_run(cell_dir(tmp_path, "FetchReach", "ddpg_her", seed), [0.5, 1.0])
+def test_unfinished_runs_are_drawn_not_counted(tmp_path):
+    grid = make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "seeds": "0-2", "steps": 4000})
+    for seed in (0, 1):
+        _fake_run(cell_dir(tmp_path, "FetchReach", "ddpg_her", seed), [0.5, 1.0, 1.0, 1.0])
+    _fake_run(cell_dir(tmp_path, "FetchReach", "ddpg_her", 2), [0.0, 0.0], finished=False)
+    (group,) = load(grid, tmp_path)
+    assert len(group.curves) == 3 and len(group.done) == 2 and group.final()["iqm"] == 1.0
     write_report(grid, tmp_path)
     md = (tmp_path / "report.md").read_text()
-    assert "| FetchReach | ddpg_her | 2 (!) |" in md and "fewer than 3 seeds" in md
+    assert "| 2 of 3 (!) |" in md and "1 run(s) not finished yet" in md and "fewer than 3 finished seeds" in md
 
 
-def test_runs_stopped_by_until_hold_their_success_in_the_curves(tmp_path):
-    """until = 1.0: a seed that stopped once solved counts at 1.0 to the end of the longest seed's run in the
-    seed-mean curve; a seed that ran out its budget below it is not extended."""
-    grid = make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "seeds": "0-2", "epochs": 4,
+def test_runs_stopped_by_until_hold_their_success_to_the_budget(tmp_path):
+    grid = make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "seeds": "0-2", "steps": 4000,
                            "until": 1.0})
-    assert grid.budget().success == 1.0
     for seed, success in enumerate([[0.2, 1.0], [0.2, 0.6, 0.8, 1.0], [0.0, 0.4, 1.0]]):
         _fake_run(cell_dir(tmp_path, "FetchReach", "ddpg_her", seed), success)
-    write_report(grid, tmp_path)
-    md = (tmp_path / "report.md").read_text()
-    assert "| ddpg_her | model-free | 1.00 (4) |" in md  # the mean curve: 1.0 at epoch 4, every seed held
-    assert "stops at its first epoch with test success >= 1" in md
-    runs_ = [[{"epoch": 1, "env_steps": 10, "test_success_rate": 0.5}],
-             [{"epoch": e, "env_steps": 10 * e, "test_success_rate": 0.1} for e in (1, 2)]]
-    assert hold_stopped(runs_, 1.0, Budget(epochs=2)) == runs_  # stopped below until (killed, or its budget)
-    solved = [[{"epoch": 1, "env_steps": 600, "test_success_rate": 1.0}]] * 2  # every seed stopped in epoch 1
-    held = hold_stopped(solved, 1.0, Budget(env_steps=3000))
-    assert [(r["epoch"], r["env_steps"], r["test_success_rate"]) for r in held[0]] == [(1, 600, 1.0), (5, 3000, 1.0)]
+    (group,) = load(grid, tmp_path)
+    assert [list(c.steps) for c in group.curves] == [[1000, 2000, 3000, 4000]] * 3
+    assert [c.final for c in group.curves] == [1.0, pytest.approx(0.8), pytest.approx(0.8)]
+    assert group.curves[0].steps_to(0.9) == 2000  # held at 1.0 from 2k on
 
 
 @pytest.mark.parametrize("until", [0, 1.5, True, "high"])
 def test_a_bad_until_is_one_line(until):
     with pytest.raises(UserError, match="until is a test success rate"):
-        make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "epochs": 1, "until": until})
+        make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "steps": 1, "until": until})
 
 
-def test_report_names_cells_trained_with_grasped_starts(tmp_path):
-    grid = make_grid("t", {"tasks": ["FetchPickAndPlace"], "agents": ["ddpg_her", "her_bc"], "seeds": [0],
-                           "epochs": 2})
-    for agent, share in (("ddpg_her", 0.5), ("her_bc", 0.0)):
-        run_dir = cell_dir(tmp_path, "FetchPickAndPlace", agent, 0)
-        _fake_run(run_dir, [0.5, 1.0])
-        runs.write_config(run_dir, {"task": "FetchPickAndPlace", "agent": agent, "train": {"grasp_starts": share}})
-    write_report(grid, tmp_path)
-    md = (tmp_path / "report.md").read_text()
-    assert "Training aid: ddpg_her on FetchPickAndPlace (grasp_starts=0.5)" in md and "her_bc on" not in md
+def test_the_rows_settings_list_every_field_changed_from_the_defaults():
+    config = {"agent": "ddpg_her", "train": {"n_test": 20, "grasp_starts": 0.5, "torch_threads": 1, "n_envs": 2},
+              "agent_config": {"workers": 2, "n_step": 3, "her": "future", "batch_size": 256}}
+    assert changed_fields(config) == {"n_test": 20, "grasp_starts": 0.5, "workers": 2, "n_step": 3}
+
+
+def test_mpc_value_reports_its_plans_and_its_actor_as_two_rows(tmp_path):
+    grid = make_grid("t", {"tasks": ["FetchPush"], "agents": ["mpc_value@tuned"], "seeds": "0-2", "steps": 3000})
+    for seed in grid.seeds:
+        _fake_run(cell_dir(tmp_path, "FetchPush", "mpc_value@tuned", seed), [0.2, 0.9, 1.0], agent="mpc_value",
+                  extra={"test_success_plan": 0.5},
+                  agent_config={"test_policy": "actor", "side_test": 20, "shaping": "reach"})
+    groups = load(grid, tmp_path)
+    assert [(g.view.label, g.view.family, round(g.final()["iqm"], 6)) for g in groups] == [
+        ("mpc_value@tuned [actor; reach-shaped plans]", "model-free", 0.7),
+        ("mpc_value@tuned [plans; reach-shaped plans]", "model-based", 0.5)]
