@@ -41,9 +41,13 @@ def test_later_narrower_patterns_win(tmp_path):
     assert settings.as_overrides({"same_params": True, "lr": 0.5}) == ["same_params=true", "lr=0.5"]
 
 
-def test_baselines_is_the_config_defaults_bit_for_bit():
+def test_baselines_is_the_config_defaults_and_the_three_known_differences():
     run = resolve("FetchPush", "ddpg_her", 0, ["settings=baselines"], Budget(epochs=1), Path("unused"))
-    assert run.agent_cfg == OffPolicyConfig() and run.train_cfg == TrainConfig() and run.settings_applied == ()
+    assert run.agent_cfg == OffPolicyConfig(init="xavier", norm_goals="her", same_params=True)
+    assert run.train_cfg == TrainConfig() and set(run.settings_applied) == {
+        "init=xavier", "norm_goals=her", "same_params=true"}
+    defaults = resolve("FetchPush", "ddpg_her", 0, ["settings=defaults"], Budget(epochs=1), Path("unused"))
+    assert defaults.agent_cfg == OffPolicyConfig() and defaults.settings_applied == ()
 
 
 def test_shipped_sets_apply_under_the_command_line(tmp_path):
