@@ -31,6 +31,7 @@ def write_report(preset: Preset, report_dir: Path) -> None:
               "row per run and test policy), `runs/<task>__<row>__<seed>/config.json` and `metrics.csv` (one row "
               "per evaluation). `testbed report DIR` writes this report again from those files alone."]
     (report_dir / "report.md").write_text("\n".join(lines) + "\n")
+    (report_dir / "leaderboard.md").write_text("\n".join(short_board(groups, preset)) + "\n")
     figures.plot_curves(groups, preset, report_dir)
     figures.plot_profiles(groups, preset, report_dir)
 
@@ -88,6 +89,22 @@ def leaderboard(groups: list[Group], preset: Preset) -> list[str]:
         lines += ["", "(!) fewer than 3 finished seeds: the interval is not to be trusted."]
     lines += ["", "Over 3 seeds the IQM cuts nothing from either end: it is their plain mean."]
     return lines
+
+
+def short_board(groups: list[Group], preset: Preset) -> list[str]:
+    """The leaderboard README.md and bench/RESULTS.md show (bench/leaderboard.py splices it in): per task, every
+    row's final success, env steps to a sustained THRESHOLD and CPU-hours per run."""
+    lines = [f"| task | row | family | seeds | final success | env steps to {THRESHOLD} | CPU-h per run |",
+             "|---|---|---|---|---|---|---|"]
+    for g in groups:
+        if g.done:
+            hours = g.cpu_hours()
+            early = " (stopped early)" if g.row.name in preset.stop_early else ""
+            lines.append(f"| {g.task} | {g.view.label} | {g.view.family} | {_seeds(g, preset)} | "
+                         f"{fmt_interval(g.final(), 'success', '-')} | {_reached(g, g.steps_to(), 'steps')} | "
+                         f"{'-' if hours is None else f'{hours:.2f}'}{early} |")
+    waiting = sum(1 for g in groups if not g.done)
+    return lines + (["", f"{waiting} task x row pairs have no finished run yet."] if waiting else [])
 
 
 def answer(groups: list[Group], preset: Preset) -> list[str]:
