@@ -1,0 +1,31 @@
+"""A task without a scripted expert takes its grid's demos from an mpc_oracle run made for it."""
+
+import pytest
+
+from experiments import grid
+from experiments.presets import make_grid
+
+
+def test_a_task_without_a_scripted_expert_is_demonstrated_by_mpc_oracle(tmp_path, monkeypatch):
+    from demos.dataset import local_ids
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "elsewhere"))  # collect_demos points it at out/
+    monkeypatch.setattr(grid, "demo_expert", lambda task: "mpc_oracle")  # as for a Hand task, on cheap Reach
+    monkeypatch.setattr(grid, "ORACLE_EXPERT", ("rollouts_per_epoch=1", "population=8", "horizon=3",
+                                                "iterations=1", "n_test=2", "n_workers=0"))
+    preset = make_grid("g", {"tasks": ["FetchReach"], "agents": ["bc"], "steps": 100, "demo_episodes": 4})
+    grid.collect_demos(preset, tmp_path)
+    assert (tmp_path / "experts" / "FetchReach__mpc_oracle" / "checkpoint.pt").exists()
+    assert grid.demo_id("FetchReach") == "fetch-reach/mpc_oracle-v0" in local_ids()
+    import minari
+
+    data = minari.load_dataset("fetch-reach/mpc_oracle-v0")
+    assert data.total_episodes == 4
+    successes = [bool(ep.infos["is_success"][-1]) for ep in data.iterate_episodes()]
+    assert sum(successes) >= 3  # the simulator's own plans reach FetchReach's goals
+    grid.collect_demos(preset, tmp_path)  # a rerun keeps the dataset (resumes) rather than collecting again
+
+
+@pytest.mark.parametrize("task, expert", [("FetchPush", "scripted"), ("HandManipulateBlockRotateZ", "mpc_oracle")])
+def test_who_demonstrates_each_task(task, expert):
+    assert grid.demo_expert(task) == expert
