@@ -108,30 +108,34 @@ def short_board(groups: list[Group], preset: Preset) -> list[str]:
 
 
 def answer(groups: list[Group], preset: Preset) -> list[str]:
-    """The mission's question answered off the leaderboard: per task, the best row at equal env steps (its
-    final success at the task's budget) and at equal CPU-hours (the fewest to a sustained 0.9)."""
-    steps, hours = [], []
+    """The mission's question answered off the leaderboard: per task, the best rows at equal env steps (the
+    highest final success at the task's budget, ties together) and at equal CPU-hours (the fewest CPU-hours to
+    a sustained THRESHOLD), and which families those are."""
+    steps, hours, winners = [], [], {}
     for task in preset.tasks:
         full = [g for g in groups if g.task == task and g.done and g.row.name not in preset.stop_early]
         if not full:
             continue
-        best = max(full, key=lambda g: g.final()["iqm"] or 0.0)
-        steps.append(f"{task} {best.view.label} ({best.view.family}, {best.final()['iqm']:.2f})")
+        top = max(g.final()["iqm"] or 0.0 for g in full)
+        best = [g for g in full if (g.final()["iqm"] or 0.0) >= top - 1e-9]
+        winners[task] = sorted({g.view.family for g in best})
+        steps.append(f"{task}: {', '.join(g.view.label for g in best)} ({top:.2f})")
         reach = [g for g in full if g.hours_to()["iqm"] is not None]
         if reach:
             quick = min(reach, key=lambda g: g.hours_to()["iqm"])
-            hours.append(f"{task} {quick.view.label} ({quick.view.family}, {quick.hours_to()['iqm']:.2f} CPU-h)")
+            hours.append(f"{task}: {quick.view.label} ({quick.view.family}, "
+                         f"{fmt_interval(quick.hours_to(), 'hours').split(' ')[0]} CPU-h)")
         else:
-            hours.append(f"{task} none within its budget")
+            hours.append(f"{task}: no row within its budget")
     if not steps:
-        return ["No run has finished yet."]
-    families = sorted({s.split("(")[1].split(",")[0] for s in steps})
+        return ["## The answer", "", "No run has finished yet."]
+    partial = "" if all(len(g.done) == len(preset.seeds) for g in groups) else \
+        " (read off the rows finished so far; the leaderboard says which are incomplete)"
     return ["## The answer", "",
-            f"At equal env steps (each task's budget) the best final success is: {'; '.join(steps)}. "
-            f"At equal CPU-hours the fewest to a sustained {THRESHOLD} are: {'; '.join(hours)}. "
-            f"So the family that wins at equal env steps is {', '.join(families)} on these tasks"
-            + ("" if all(len(g.done) == len(preset.seeds) for g in groups) else
-               " (read off the rows finished so far; the tables below say which are incomplete)") + "."]
+            f"At equal env steps (each task's budget) the highest final success is {'; '.join(steps)}. "
+            f"At equal CPU-hours the fewest to a sustained {THRESHOLD} are {'; '.join(hours)}. "
+            "So the family ahead at equal env steps is " +
+            "; ".join(f"{' and '.join(f)} on {t}" for t, f in winners.items()) + f"{partial}."]
 
 
 def protocol(groups: list[Group], preset: Preset) -> list[str]:
@@ -144,11 +148,14 @@ def protocol(groups: list[Group], preset: Preset) -> list[str]:
         every = ", ".join(f"{e:,}" if e else "every epoch" for e in sorted(recorded, key=lambda e: e or 0)) or "-"
         lines.append(f"| {task} | {t.env_id} | {t.reward_type} | {preset.task_steps(task):,} | {every} | "
                      f"{preset.n_test} |")
+    trains = [g.config.get("train", {}) for g in groups if g.config]
+    alone = trains and all(t.get("torch_threads") == 1 and t.get("n_workers") == 0 for t in trains)
     lines += ["", f"Seeds {list(preset.seeds)}. Every row of a task trains the same env steps, is tested at the "
               "same env steps with the same number of deterministic test episodes from the task's own resets, "
-              "and starts its training episodes from the task's resets unless its name says otherwise. Each run "
-              "uses one torch thread with its envs in its own process; CPU-hours are its wall time x the CPUs it "
-              "used."]
+              "and starts its training episodes from the task's resets unless its name says otherwise. "
+              + ("Each run used one torch thread with its envs in its own process. " if alone else "")
+              + "CPU-hours are a run's own CPU time (the process's; wall time x CPUs where it stepped its envs in "
+              "worker processes), so a busy machine does not inflate them."]
     if preset.until is not None:
         lines += ["", f"Each run stops at its first test with success >= {preset.until:g} (`until`): its curve and "
                   "its figures hold that reading to the end of the budget."]
@@ -167,7 +174,9 @@ def row_settings(groups: list[Group], preset: Preset) -> list[str]:
         seen.add(g.row.name)
         changed = changed_fields(g.config)
         fields = ", ".join(f"{k}={v}" for k, v in sorted(changed.items())) or "none"
-        lines.append(f"| {g.row.name} | {g.config.get('agent')} | {g.config.get('settings', '-')} | {fields} |")
+        chosen = g.config.get("settings", "-")
+        chosen += "" if g.config.get("settings_applied") else " (sets nothing on this task)"
+        lines.append(f"| {g.row.name} | {g.config.get('agent')} | {chosen} | {fields} |")
     return lines
 
 

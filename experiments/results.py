@@ -152,12 +152,15 @@ def _config(run_dir: Path) -> dict[str, Any]:
 
 
 def hold_stopped(group: Group, until: float) -> None:
-    """Runs that stopped early at test success >= until hold their last reading at the longest run's later
-    evaluations and at the end of the budget, so their figures and curves run to the budget as the others'."""
+    """Runs that stopped early at test success >= until hold their last reading at every later evaluation
+    point of the longest run and of the grid's test interval, to the end of the budget, so their figures and
+    curves run to the budget as the others' do."""
     if not group.curves:
         return
     longest = max(group.curves, key=lambda c: len(c.steps))
-    later = list(longest.steps) + ([float(group.budget)] if group.budget > longest.steps[-1] else [])
+    every = (group.config.get("budget") or {}).get("eval_every")
+    points = np.arange(every, group.budget + 1, every, dtype=float) if every else np.array([float(group.budget)])
+    later = sorted(set(longest.steps) | set(points) | {float(group.budget)})
     for c in group.curves:
         if c.success[-1] < until:
             continue
@@ -208,7 +211,9 @@ def fmt_interval(s: dict[str, float | None], kind: str, missing: str = "not with
         if kind == "success":
             return f"{v:.2f}"
         if kind == "hours":
-            return f"{v:.2f}"
+            return f"{v:.2g}" if v < 0.1 else f"{v:.2f}"
+        if v == 0:
+            return "0"
         return f"{v / 1e6:.2f}M" if v >= 1e6 else f"{v / 1e3:.0f}k"
 
     if s["iqm"] is None:

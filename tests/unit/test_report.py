@@ -59,7 +59,7 @@ def test_report_reads_sustained_figures_with_intervals_and_improvement(tmp_path)
     assert "| FetchReach | her_bc | rl+demos | 3 | 0.97 [0.95, 1.00] | 2k [2k, 2k] |" in md
     assert "| ddpg_her | model-free | 3 | 0.59 [0.27, 0.93] | not within budget (1 of 3 seeds got there) |" in md
     assert "| all tasks | her_bc | ddpg_her | 1.00 [1.00, 1.00] |" in md  # every her_bc run beats every ddpg_her run
-    assert "## The answer" in md and "FetchReach her_bc (rl+demos, 0.97)" in md
+    assert "## The answer" in md and "highest final success is FetchReach: her_bc (0.97)" in md
     assert "## Beside the seed thesis" in md and "| FetchPush | DDPG+HER | 1.00 (2.2M) | ddpg_her |" in md
     for stem in ("success", "profiles"):
         for ext in ("png", "svg", "pdf"):
