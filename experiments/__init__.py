@@ -96,7 +96,8 @@ def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | 
     else:
         run_grid(chosen, report_dir, jobs, progress)
     write_report(chosen, report_dir)
-    console.print(f"wrote {report_dir / 'report.md'}, {report_dir / 'success.png'}, {report_dir / 'results.csv'}")
+    console.print(f"wrote {report_dir / 'report.md'}, {report_dir / 'success.png'} (and .svg, .pdf), "
+                  f"{report_dir / 'profiles.png'}, {report_dir / 'results.csv'}, {report_dir / 'leaderboard.md'}")
     return report_dir
 
 
@@ -105,7 +106,8 @@ def report(report_dir: Path, console: Any) -> Path:
     config.json and metrics.csv)."""
     preset = recorded_preset(report_dir)
     write_report(preset, report_dir)
-    console.print(f"wrote {report_dir / 'report.md'}, results.csv, success.png/svg/pdf, profiles.png/svg/pdf")
+    console.print(f"wrote {report_dir / 'report.md'}, results.csv, leaderboard.md, success.png|svg|pdf, "
+                  "profiles.png|svg|pdf")
     return report_dir
 
 

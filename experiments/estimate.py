@@ -17,8 +17,14 @@ HAND_FACTOR = 1.3
 
 
 def cell_steps(preset: Preset, task: str, row: str, seed: int) -> int:
-    """The env steps one cell trains: the task's budget, or where the row stops early."""
-    return preset.row_steps(task, row)
+    """The env steps one cell trains: the task's budget, or where the row stops early; none for an agent that
+    learns from demos only (bc)."""
+    return 0 if parse_row(row).agent in DEMOS_ONLY else preset.row_steps(task, row)
+
+
+DEMOS_ONLY = {"bc"}
+"""agents that spend no env steps: a cell of theirs costs DEMOS_ONLY_HOURS"""
+DEMOS_ONLY_HOURS = 0.01
 
 
 def _rows(run_dir: Path) -> list[dict[str, Any]]:
@@ -44,9 +50,11 @@ def cpu_hours(steps: int, task: str, row: str) -> float:
     """CPU-hours to train a row for `steps` env steps of `task`, at its measured rate (the row's own entry
     in rates.toml, else its agent's)."""
     parsed = parse_row(row)
+    if parsed.agent in DEMOS_ONLY:
+        return DEMOS_ONLY_HOURS
     rate = float(RATES.get(row, RATES.get(parsed.agent, RATES["default"])))
     factor = HAND_FACTOR if TASKS[task].family == "hand" else 1.0
-    return steps * factor / rate / 3600.0
+    return steps * factor / rate / 3600.0 + (DEMOS_ONLY_HOURS if parsed.pretrain is not None else 0.0)
 
 
 def print_estimate(preset: Preset, jobs: int, console: Any) -> float:
@@ -62,7 +70,7 @@ def print_estimate(preset: Preset, jobs: int, console: Any) -> float:
         table.add_row(task, agent, str(seed), f"{steps:,}", f"{h:.2f}")
     console.print(table)
     bound = f" (at most: runs stop at test success {preset.until:g})" if preset.until is not None else ""
-    console.print(f"{len(cells(preset))} cells, about {total:.1f} CPU-hours{bound} (measured rates at default "
-                  f"settings, experiments/rates.toml): about {total / max(1, jobs):.1f} h wall with {jobs} at a time "
+    console.print(f"{len(cells(preset))} cells, about {total:.1f} CPU-hours{bound} (measured rates, "
+                  f"experiments/rates.toml): about {total / max(1, jobs):.1f} h wall with {jobs} at a time "
                   "here")
     return total
