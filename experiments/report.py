@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments import figures, stats
+from experiments.grid import demo_expert
 from experiments.presets import Preset
 from experiments.results import THRESHOLD, Group, changed_fields, final_matrix, fmt_interval, load
 from experiments.thesis import thesis_section
@@ -36,6 +37,10 @@ def write_report(preset: Preset, report_dir: Path) -> None:
     figures.plot_profiles(groups, preset, report_dir)
 
 
+def fmt_hours(hours: float | None) -> str:
+    return "-" if hours is None else (f"{hours:.2g}" if hours < 0.1 else f"{hours:.2f}")
+
+
 def _seeds(g: Group, preset: Preset) -> str:
     n, total = len(g.done), len(preset.seeds)
     return f"{n}" if n == total and len(g.curves) == n else f"{n} of {total}" + (" (!)" if n < 3 else "")
@@ -48,10 +53,13 @@ def _note(g: Group, preset: Preset) -> str:
     running = len(g.curves) - len(g.done)
     if running:
         notes.append(f"{running} run(s) not finished yet (drawn, not counted)")
+    demos = f"{preset.demo_episodes} {demo_expert(g.task)} demos"
     if g.row.pretrain is not None:
-        notes.append("after bc pretraining on the demos (no env steps)")
-    if g.config.get("agent") == "bc":
-        notes.append("no env steps: learns from the demos only")
+        notes.append(f"after bc pretraining on {demos} (no env steps)")
+    elif g.config.get("agent") == "bc":
+        notes.append(f"no env steps: learns from {demos} only")
+    elif (g.config.get("agent_config") or {}).get("demos"):
+        notes.append(f"learns from {demos} too")
     return "; ".join(notes)
 
 
@@ -83,7 +91,7 @@ def leaderboard(groups: list[Group], preset: Preset) -> list[str]:
             hours = g.cpu_hours()
             lines.append(f"| {task} | {g.view.label} | {g.view.family} | {_seeds(g, preset)} | "
                          f"{fmt_interval(g.final(), 'success', '-')} | {_reached(g, g.steps_to(), 'steps')} | "
-                         f"{_reached(g, g.hours_to(), 'hours')} | {'-' if hours is None else f'{hours:.2f}'} | "
+                         f"{_reached(g, g.hours_to(), 'hours')} | {fmt_hours(hours)} | "
                          f"{_note(g, preset)} |")
     if any("(!)" in line for line in lines):
         lines += ["", "(!) fewer than 3 finished seeds: the interval is not to be trusted."]
@@ -102,7 +110,7 @@ def short_board(groups: list[Group], preset: Preset) -> list[str]:
             early = " (stopped early)" if g.row.name in preset.stop_early else ""
             lines.append(f"| {g.task} | {g.view.label} | {g.view.family} | {_seeds(g, preset)} | "
                          f"{fmt_interval(g.final(), 'success', '-')} | {_reached(g, g.steps_to(), 'steps')} | "
-                         f"{'-' if hours is None else f'{hours:.2f}'}{early} |")
+                         f"{fmt_hours(hours)}{early} |")
     waiting = sum(1 for g in groups if not g.done)
     return lines + (["", f"{waiting} task x row pairs have no finished run yet."] if waiting else [])
 
