@@ -12,7 +12,13 @@ cd "$(dirname "$0")/.."
 outputs=(report.md results.csv leaderboard.md success.png success.svg success.pdf profiles.png profiles.svg
          profiles.pdf)
 while true; do
-  done_runs=$(grep -l '"finished": true' "$dir"/runs/*/config.json 2>/dev/null | xargs -r -n1 dirname)
+  # a pretraining run (__pretrain) goes in with its row's run only: a fresh clone cannot fine-tune from it
+  # without its checkpoint, so until its row finishes it stays on this machine to be resumed
+  done_runs=$(grep -l '"finished": true' "$dir"/runs/*/config.json 2>/dev/null | xargs -r -n1 dirname |
+              while read -r r; do
+                main=${r%__pretrain}
+                if [ "$main" = "$r" ] || grep -q '"finished": true' "$main/config.json" 2>/dev/null; then echo "$r"; fi
+              done)
   if [ -n "$done_runs" ]; then
     tmp=$(mktemp -d)
     cp "$dir/preset.json" "$tmp/"

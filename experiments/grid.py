@@ -122,6 +122,8 @@ def _run_cell(task: str, name: str, seed: int, preset: Preset, run_dir: Path, jo
     its own) and starts from its policy, with its network's shape."""
     every = eval_every(preset, task)
     run = _resolve(preset, task, name, seed, run_dir, jobs, every)
+    if finished(run_dir, run.config()["budget"]):  # e.g. a committed cell on a fresh clone: no checkpoint needed
+        return task, name, seed
     if parse_row(name).pretrain is not None:
         source_dir = pretrain_dir(run_dir.parent.parent, task, name, seed)
         source = _resolve(preset, task, name, seed, source_dir, jobs, every, pretrain=True)
@@ -132,6 +134,14 @@ def _run_cell(task: str, name: str, seed: int, preset: Preset, run_dir: Path, jo
         run.init_from = str(source_dir)
     train(run, resume=(run_dir / "config.json").exists())
     return task, name, seed
+
+
+def finished(run_dir: Path, budget: dict) -> bool:
+    """Whether run_dir holds a run that finished the budget asked of it now (its config.json says so)."""
+    if not (run_dir / "config.json").exists():
+        return False
+    held = runs.read_config(run_dir)
+    return bool(held.get("finished")) and held.get("budget") == budget
 
 
 def check_cells(preset: Preset) -> None:
