@@ -22,6 +22,11 @@ def test_compare_smoke_writes_report_and_resumes(tmp_path):
     res = cli("compare", "--preset", "smoke", "--out", str(out), timeout=600)
     assert res.returncode == 0, res.stderr
     assert (out / "runs" / "FetchReach__ddpg_her__0" / "metrics.csv").read_text() == before
+    for ckpt in out.glob("runs/*/checkpoint.pt"):  # as on a fresh clone of committed cells: done without them
+        ckpt.unlink()
+    res = cli("compare", "--preset", "smoke", "--out", str(out), timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert (out / "runs" / "FetchReach__ddpg_her__0" / "metrics.csv").read_text() == before
 
 
 def test_compare_refuses_a_folder_of_another_kind(tmp_path):
