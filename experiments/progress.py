@@ -6,6 +6,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from testbed.fmt import format_duration
+
 Cell = tuple[str, str, int]
 
 
@@ -64,12 +66,3 @@ class GridProgress:
         when = "" if eta is None else f"; ETA {format_duration(eta)}"
         return (f"cells: {len(self.done)}/{self.total} done, {len(self.running)} running, "
                 f"{len(self.failed)} failed, {self.queued} queued{when}")
-
-
-def format_duration(seconds: float) -> str:
-    """12 s, 7 min, 3.4 h."""
-    if seconds < 60:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"

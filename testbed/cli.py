@@ -16,6 +16,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from testbed.errors import UserError  # noqa: E402
+from testbed.fmt import format_duration  # noqa: E402
 from testbed.registry import AGENTS, COMMANDS, PRESETS, SUBCOMMANDS, load_plugins  # noqa: E402
 from testbed.tasks import TASKS, get_task  # noqa: E402
 from testbed.types import Budget  # noqa: E402
@@ -80,26 +81,38 @@ def agents(
 
 
 class _Progress:
-    """A progress bar over epochs or env steps, showing test success and steps/s."""
+    """Progress over epochs or env steps with test success, steps/s and an ETA: a bar on a terminal, one plain
+    line per test when stdout is a file or a pipe (`testbed train ... > run.log` can be followed with tail -f)."""
 
     def __init__(self, budget: Budget, done_rows: list[dict]) -> None:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         self.by_steps = budget.env_steps is not None
-        total = budget.env_steps if self.by_steps else budget.epochs
+        self.total = budget.env_steps if self.by_steps else budget.epochs
+        self.plain = not console.is_terminal
         self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
-                                 TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(), console=console)
-        self.bar = self.progress.add_task("training", total=total)
+                                 TextColumn("{task.completed:,.0f}/{task.total:,.0f}"), TimeElapsedColumn(),
+                                 TextColumn("ETA"), TimeRemainingColumn(), console=console, disable=self.plain)
+        self.bar = self.progress.add_task("training", total=self.total)
         self.t0, self.s0 = time.perf_counter(), (done_rows[-1]["env_steps"] if done_rows else 0)
+        self.e0 = done_rows[-1]["epoch"] if done_rows else 0
         if done_rows:
             self(done_rows[-1])
 
     def __call__(self, row: dict) -> None:
-        rate = (row["env_steps"] - self.s0) / max(1e-9, time.perf_counter() - self.t0)
-        self.progress.update(
-            self.bar, completed=row["env_steps"] if self.by_steps else row["epoch"],
-            description=f"epoch {int(row['epoch'])} test success {row['test_success_rate']:.2f} {rate:.0f} steps/s",
-        )
+        elapsed = max(1e-9, time.perf_counter() - self.t0)
+        rate = (row["env_steps"] - self.s0) / elapsed
+        done = row["env_steps"] if self.by_steps else row["epoch"]
+        self.progress.update(self.bar, completed=min(done, self.total or done),
+                             description=f"epoch {int(row['epoch'])} test success {row['test_success_rate']:.2f} "
+                             f"{rate:.0f} steps/s")
+        if self.plain:
+            pace = (done - (self.s0 if self.by_steps else self.e0)) / elapsed
+            left = max(0.0, (self.total or done) - done) / pace if pace > 0 else None
+            unit = "env steps" if self.by_steps else "epochs"
+            eta = "-" if left is None else format_duration(left)
+            print(f"epoch {int(row['epoch'])}  {unit} {int(done):,}/{int(self.total or done):,}  test success "
+                  f"{row['test_success_rate']:.2f}  {rate:.0f} steps/s  ETA {eta}", flush=True)
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})

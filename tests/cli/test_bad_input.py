@@ -89,4 +89,4 @@ def test_config_records_resolved_settings_and_versions(finished_run):
     assert cfg["agent_config"]["n_cycles"] == 1 and cfg["agent_config"]["gamma"] == 0.0
     assert cfg["versions"]["mujoco"].startswith("3.11")
     header = (finished_run / "metrics.csv").read_text().splitlines()[0]
-    assert header.startswith("epoch,env_steps,wall_s,test_success_rate,test_return,train_success_rate")
+    assert header.startswith("epoch,env_steps,wall_s,cpu_s,test_success_rate,test_return,train_success_rate")

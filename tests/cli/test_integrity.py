@@ -59,7 +59,7 @@ def test_resume_extends_the_budget_in_config_and_refuses_seed_out_and_bad_budget
     (out / "config.json").write_text(json.dumps(config))
     assert cli("train", "--resume", str(out), "--until", "0.5").returncode == 0  # keeps the recorded epochs
     budget = json.loads((out / "config.json").read_text())["budget"]
-    assert budget == {"epochs": 2, "env_steps": None, "success": 0.5} and len(_rows(out)) == 2
+    assert budget == {"epochs": 2, "env_steps": None, "success": 0.5, "eval_every": None} and len(_rows(out)) == 2
 
 
 def test_a_corrupt_checkpoint_is_named_not_loaded(tmp_path):
