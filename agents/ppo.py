@@ -48,11 +48,11 @@ class PPOConfig:
     layers: int = 2
     """hidden layers"""
     vf_coef: float = 0.5
-    """weight of the value loss"""
+    """weight of the value loss (> 0)"""
     ent_coef: float = 0.0
-    """weight of the entropy bonus"""
+    """weight of the entropy bonus (>= 0)"""
     max_grad_norm: float = 0.5
-    """gradient norm clip"""
+    """gradient norm clip (> 0)"""
     init_log_std: float = -0.5
     """initial log std of the action noise"""
     activation: str = "tanh"
@@ -71,6 +71,10 @@ class PPOConfig:
         require_positive(self, "rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.lr > 0):
             raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
+        if not (self.max_grad_norm > 0 and self.vf_coef > 0 and self.ent_coef >= 0 and self.n_cycles >= 0):
+            raise ValueError(f"need max_grad_norm > 0 (a negative clip flips every gradient), vf_coef > 0, "
+                             f"ent_coef >= 0 and n_cycles >= 0; got max_grad_norm={self.max_grad_norm}, "
+                             f"vf_coef={self.vf_coef}, ent_coef={self.ent_coef}, n_cycles={self.n_cycles}")
 
 
 class NetShape(Protocol):

@@ -191,7 +191,7 @@ def evaluate_cmd(
     """Evaluate a run's checkpoint with the deterministic policy."""
     from testbed import runs
     from testbed.collect import Collector
-    from testbed.train import evaluate, from_run_dir, make_agent
+    from testbed.train import evaluate, from_run_dir, load_agent, make_agent
 
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
@@ -202,10 +202,7 @@ def evaluate_cmd(
     run = from_run_dir(run_dir)
     state = runs.load_checkpoint(run_dir)
     agent = make_agent(run)
-    try:
-        agent.load_state_dict(state["agent"])
-    except (KeyError, RuntimeError, ValueError) as e:
-        raise UserError(f"checkpoint in {run_dir} does not fit agent {run.spec.name!r} ({type(e).__name__})") from None
+    load_agent(run, agent, state, f"eval {run_dir}")  # a checkpoint of another task, agent or seed: one line
     with Collector(run.task, min(episodes, run.train_cfg.n_envs), run.train_cfg.n_workers, seed=run.seed + 10_000,
                    record_states=run.spec.needs_states) as c:
         success, ret = evaluate(agent, c, episodes)

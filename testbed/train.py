@@ -284,8 +284,8 @@ def _restore(run: Run, agent: Any) -> dict[str, Any] | None:
 def load_agent(run: Run, agent: Any, state: dict[str, Any], label: str) -> None:
     """Load a checkpoint's agent state into `agent`, built from `run`; a checkpoint of another task or agent,
     or one whose tensors do not fit, is a UserError starting with `label`."""
-    for key, mine in (("task", run.task.name), ("agent_name", run.spec.name)):
-        if state.get(key, mine) != mine:
+    for key, mine in (("task", run.task.name), ("agent_name", run.spec.name), ("seed", run.seed)):
+        if state.get(key, mine) != mine:  # checkpoints from before the seed was kept have none
             raise UserError(f"{label}: its checkpoint is of {key.removesuffix('_name')} {state[key]!r}, but "
                             f"config.json says {mine!r}")
     try:
@@ -326,7 +326,7 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
             })
         wall, cpu = wall_before + time.perf_counter() - start, cpu_before + time.process_time() - cpu_start
         runs.save_checkpoint(run.run_dir, {
-            "format": 1, "task": run.task.name, "agent_name": run.spec.name,
+            "format": 1, "task": run.task.name, "agent_name": run.spec.name, "seed": run.seed,
             "agent": agent.state_dict(), "collector": collector.state_dict(),
             "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall, "cpu_s": cpu,
             **({"cuda_rng": torch.cuda.get_rng_state_all()} if torch.cuda.is_initialized() else {}),

@@ -263,3 +263,23 @@ def test_model_check_seed_and_hand_edited_config_types(tmp_path):
     config["budget"]["success"], config["agent_config"]["batch_size"] = None, "many"
     (out / "config.json").write_text(json.dumps(config))
     _assert_clean_error(cli("eval", str(out), "--episodes", "1"), "batch_size")
+
+
+def test_a_checkpoint_of_another_seed_or_task_is_refused_by_resume_and_eval(tmp_path):
+    """A seed-1 checkpoint copied into a seed-0 folder, or a FetchReach-dense one into a FetchReach folder:
+    `--resume` and `eval` say so in one line and leave the folder as it was."""
+    import shutil
+
+    common = ("--agent", "ddpg_her", "--epochs", "1", "n_cycles=1", "n_test=1")
+    for name, task, seed in (("a", "FetchReach", "0"), ("b", "FetchReach", "1"), ("c", "FetchReach-dense", "0")):
+        res = cli("train", "--task", task, "--seed", seed, "--out", str(tmp_path / name), *common)
+        assert res.returncode == 0, res.stderr
+    for other, needle in (("b", "its checkpoint is of seed 1, but config.json says 0"),
+                          ("c", "its checkpoint is of task 'FetchReach-dense', but config.json says 'FetchReach'")):
+        target = tmp_path / f"a_{other}"
+        shutil.copytree(tmp_path / "a", target)
+        shutil.copy(tmp_path / other / "checkpoint.pt", target / "checkpoint.pt")
+        before = (target / "metrics.csv").read_bytes()
+        _assert_clean_error(cli("train", "--resume", str(target), "--epochs", "2"), needle)
+        _assert_clean_error(cli("eval", str(target), "--episodes", "1"), needle)
+        assert (target / "metrics.csv").read_bytes() == before
