@@ -10,7 +10,6 @@ from typing import Any
 
 import numpy as np
 import typer
-from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
@@ -19,11 +18,12 @@ from demos.experts import scripted_expert
 from testbed.collect import Collector
 from testbed.config import check_seed
 from testbed.errors import UserError
+from testbed.fmt import make_console
 from testbed.tasks import TASKS, Task, get_task
 from testbed.types import Episodes, Obs
 
 app = typer.Typer(help="Demonstration datasets (Minari): collect, list, show, verify.", no_args_is_help=True)
-console = Console()
+console = make_console()
 
 
 def _expert(task: Task, expert: str) -> tuple[Callable[[Obs], np.ndarray], str]:

@@ -12,11 +12,10 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typer  # noqa: E402
-from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from testbed.errors import UserError  # noqa: E402
-from testbed.fmt import format_duration  # noqa: E402
+from testbed.fmt import format_duration, make_console  # noqa: E402
 from testbed.registry import AGENTS, COMMANDS, PRESETS, SUBCOMMANDS, load_plugins  # noqa: E402
 from testbed.tasks import TASKS, get_task  # noqa: E402
 from testbed.types import Budget  # noqa: E402
@@ -25,7 +24,7 @@ app = typer.Typer(
     help="Train and compare manipulation-learning agents on Fetch and Shadow Hand tasks.",
     add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None, no_args_is_help=True,
 )
-console = Console()
+console = make_console()
 
 
 @app.command()
