@@ -104,7 +104,7 @@ class BCAgent:
         self.data = self._load()  # a missing or mismatched dataset fails here, before any training
 
     def to_device(self, device: str) -> None:
-        """Put the policy, the demos and the updates on `device` (testbed.train.place decides which); the
+        """Put the policy, the demos and the updates on `device` (testbed.loop.place decides which); the
         random draws stay on the CPU generator."""
         self.device = torch.device(device)
         self.policy.to(self.device)

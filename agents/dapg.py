@@ -135,7 +135,7 @@ class DAPGAgent:
         self.demo_a = torch.from_numpy(eps.actions.reshape(-1, task.act_dim))  # (M, A)
 
     def to_device(self, device: str) -> None:
-        """Put the network, the demos and the updates on `device` (testbed.train.place decides which); the
+        """Put the network, the demos and the updates on `device` (testbed.loop.place decides which); the
         random draws stay on the CPU generator."""
         self.device = torch.device(device)
         self.net.to(self.device)

@@ -200,7 +200,7 @@ class OffPolicyAgent:
         self.device = torch.device("cpu")
 
     def to_device(self, device: str) -> None:
-        """Put networks and updates on `device` (testbed.train.place decides which); the replay stays on the CPU."""
+        """Put networks and updates on `device` (testbed.loop.place decides which); the replay stays on the CPU."""
         self.device = torch.device(device)
         self.nets.to(self.device)
         self.targets.to(self.device)

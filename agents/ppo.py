@@ -178,7 +178,7 @@ class PPOAgent:
         self.device = torch.device("cpu")
 
     def to_device(self, device: str) -> None:
-        """Put the network and its updates on `device` (testbed.train.place decides which); the random
+        """Put the network and its updates on `device` (testbed.loop.place decides which); the random
         draws stay on the CPU generator, so a seed gives the same draws on every device."""
         self.device = torch.device(device)
         self.net.to(self.device)

@@ -26,8 +26,8 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     os.environ["MINARI_DATASETS_PATH"] = str(tmp / "minari")
     from demos.dataset import default_id
+    from testbed.loop import resolve, train
     from testbed.tasks import get_task
-    from testbed.train import resolve, train
     from testbed.types import Budget
 
     print("| task | demos | max test success (epoch) | final test success | epochs |")

@@ -53,7 +53,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     os.environ["MINARI_DATASETS_PATH"] = str(tmp / "minari")
     torch.set_num_threads(1)
-    from testbed.train import resolve, train
+    from testbed.loop import resolve, train
     from testbed.types import Budget
 
     common = ["n_workers=0", f"n_test={a.n_test}"]

@@ -29,7 +29,7 @@ def main() -> None:
     dataset = f"fetch-pick-and-place/scripted{args.demos}-v0"
 
     from demos.dataset import local_ids
-    from testbed.train import resolve, train
+    from testbed.loop import resolve, train
     from testbed.types import Budget
 
     if dataset not in local_ids():

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from agents.mpc import model_from_settings
+from testbed.loop import from_run_dir, load_agent, make_agent
 from testbed.runs import load_checkpoint
-from testbed.train import from_run_dir, load_agent, make_agent
 from world_models.common import episode_transitions
 
 

@@ -24,7 +24,7 @@ TARGET = 0.95
 
 
 def testbed_ddpg_her(seed: int, steps: int) -> dict:
-    from testbed.train import resolve, train
+    from testbed.loop import resolve, train
     from testbed.types import Budget
 
     with tempfile.TemporaryDirectory() as tmp:

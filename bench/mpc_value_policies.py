@@ -19,8 +19,8 @@ import torch
 from agents.mpc_value import MPCValueAgent
 from testbed.collect import Collector
 from testbed.errors import UserError
+from testbed.loop import from_run_dir, load_agent, make_agent
 from testbed.runs import load_checkpoint
-from testbed.train import from_run_dir, load_agent, make_agent
 
 
 def main() -> None:

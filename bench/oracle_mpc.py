@@ -27,7 +27,7 @@ def main() -> None:
     p.add_argument("--elites", type=int, default=8)
     args = p.parse_args()
 
-    from testbed.train import resolve, train
+    from testbed.loop import resolve, train
     from testbed.types import Budget
 
     for task in args.tasks.split(","):

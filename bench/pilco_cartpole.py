@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from testbed.train import resolve, train
+from testbed.loop import resolve, train
 from testbed.types import Budget
 
 

@@ -31,7 +31,7 @@ def main() -> None:
     p.add_argument("--agents", default="mpc_ensemble,ddpg_her")
     args = p.parse_args()
 
-    from testbed.train import resolve, train
+    from testbed.loop import resolve, train
     from testbed.types import Budget
 
     runs = {"mpc_ensemble": [f"n_test={args.n_test}", f"shaping={args.shaping}",

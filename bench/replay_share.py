@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from testbed.collect import Collector
-from testbed.train import make_agent, resolve
+from testbed.loop import make_agent, resolve
 from testbed.types import Budget
 
 

@@ -30,8 +30,8 @@ def _expert(task: Task, expert: str) -> tuple[Callable[[Obs], np.ndarray], str]:
     """The policy behind --expert: `scripted`, or a run directory of `testbed train`."""
     if expert == "scripted":
         return scripted_expert(task.name), "scripted"
+    from testbed.loop import from_run_dir, load_agent, make_agent
     from testbed.runs import load_checkpoint
-    from testbed.train import from_run_dir, load_agent, make_agent
 
     run = from_run_dir(Path(expert))
     if run.task.name.removesuffix("-dense") != task.name.removesuffix("-dense"):

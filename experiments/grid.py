@@ -16,9 +16,9 @@ from experiments.progress import GridProgress
 from experiments.rows import parse_row, protocol_overrides
 from testbed import runs
 from testbed.errors import UserError
+from testbed.loop import INHERITED, Run, TrainConfig, from_run_dir, inherited_overrides, resolve, train
 from testbed.registry import get_agent
 from testbed.tasks import TASKS
-from testbed.train import INHERITED, Run, TrainConfig, from_run_dir, inherited_overrides, resolve, train
 from testbed.types import Budget
 
 

@@ -177,8 +177,8 @@ def changed_fields(config: dict[str, Any]) -> dict[str, Any]:
     for where it ran (threads, workers, device, the demos' id)."""
     from dataclasses import MISSING, fields
 
+    from testbed.loop import TrainConfig
     from testbed.registry import get_agent
-    from testbed.train import TrainConfig
 
     plumbing = {"n_workers", "torch_threads", "device", "tensorboard", "demos"}
     out = {}

@@ -56,8 +56,8 @@ def agents(
         return
     from testbed import settings as settings_mod
     from testbed.config import field_docs, to_dict
+    from testbed.loop import TrainConfig, resolve
     from testbed.registry import get_agent
-    from testbed.train import TrainConfig, resolve
 
     spec = get_agent(settings)
     values: dict[str, object] = {}
@@ -135,8 +135,8 @@ def train(
     """Train one agent on one task. Extra arguments `field=value` override config fields
     (`testbed agents --settings AGENT` lists them with their defaults)."""
     from testbed import runs
-    from testbed.train import check_budget, from_run_dir, resolve
-    from testbed.train import train as run_training
+    from testbed.loop import check_budget, from_run_dir, resolve
+    from testbed.loop import train as run_training
 
     overrides = list(ctx.args) + ([f"demos={demos}"] if demos else [])
     check_budget(Budget(epochs, steps, until, eval_every))
@@ -165,8 +165,8 @@ def train(
         if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
             raise UserError(f"--out {run_dir} already exists and is not empty; choose another folder or --resume it")
         if init_from is not None:
+            from testbed.loop import inherited_overrides, init_source
             from testbed.registry import get_agent
-            from testbed.train import inherited_overrides, init_source
 
             source, _ = init_source(init_from, get_task(task))
             overrides = inherited_overrides(source, get_agent(agent), overrides) + overrides
@@ -190,7 +190,7 @@ def evaluate_cmd(
     """Evaluate a run's checkpoint with the deterministic policy."""
     from testbed import runs
     from testbed.collect import Collector
-    from testbed.train import evaluate, from_run_dir, load_agent, make_agent
+    from testbed.loop import evaluate, from_run_dir, load_agent, make_agent
 
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
@@ -248,6 +248,19 @@ def compare(
                         epochs=epochs, overrides=list(ctx.args), out=out, jobs=jobs or os.cpu_count() or 1,
                         dry_run=dry_run, console=console,
                         backend=backend, address=address)
+
+
+@app.command()
+def export(
+    run_dir: Path = typer.Argument(..., help="a run directory written by `testbed train`"),
+    out: Path = typer.Option(..., help="the policy file to write (must not exist), e.g. policy.pt"),
+) -> None:
+    """Write a run's policy (its config and what acting needs, no replay or optimisers) into one file that
+    `testbed.load_policy(FILE).predict(obs)` reads."""
+    from testbed.policy import export as export_policy
+
+    export_policy(run_dir, out)
+    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): testbed.load_policy({str(out)!r})")
 
 
 @app.command()

@@ -140,6 +140,16 @@ tensor of the same bytes (500 MB: 14 s against 0.4 s), and replays are ndarrays 
 ARRAY_TAG = "__ndarray__"
 
 
+def to_storage(obj: Any) -> Any:
+    """`obj` with its ndarrays as raw tensor storage, for torch.save (see _tensors)."""
+    return _tensors(obj)
+
+
+def from_storage(obj: Any) -> Any:
+    """The inverse of to_storage, for what torch.load read."""
+    return _arrays(obj)
+
+
 def _tensors(obj: Any) -> Any:
     """`obj` with every ndarray of a RAW_DTYPES dtype inside dicts, lists and tuples as {ARRAY_TAG: tensor}
     (zero-copy views)."""

@@ -93,7 +93,8 @@ def test_rows_with_sets_aids_and_pretraining_run_under_one_protocol(tmp_path):
     assert steps[0] == steps[1] == ["200", "400"]  # the same test points: the lcm of the rows' 200-step epochs
     md = (out / "report.md").read_text()
     assert "| FetchReach | bc>ddpg_her+n_cycles=2 | rl+demos |" in md and "after bc pretraining" in md
-    assert "| ddpg_her@baselines+n_cycles=2 | ddpg_her | baselines | n_cycles=2, n_test=2 |" in md
+    assert ("| ddpg_her@baselines+n_cycles=2 | ddpg_her | baselines | init=xavier, n_cycles=2, n_test=2, "
+            "norm_goals=her, same_params=True |") in md
     before = {f: (out / f).read_bytes() for f in ("report.md", "results.csv")}
     res = cli("report", str(out))
     assert res.returncode == 0, res.stderr

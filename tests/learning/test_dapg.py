@@ -7,8 +7,8 @@ import torch
 from demos import dataset as ds
 from demos.experts import scripted_expert
 from testbed.collect import Collector
+from testbed.loop import make_agent, resolve, train
 from testbed.tasks import get_task
-from testbed.train import make_agent, resolve, train
 from testbed.types import Budget
 from tests.helpers import cli
 

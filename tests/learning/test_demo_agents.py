@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from testbed.train import make_agent, resolve, train
+from testbed.loop import make_agent, resolve, train
 from testbed.types import Budget
 from tests.helpers import cli, scripted_demos
 

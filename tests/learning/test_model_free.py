@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from testbed.train import from_run_dir, resolve, train
+from testbed.loop import from_run_dir, resolve, train
 from testbed.types import Budget
 
 

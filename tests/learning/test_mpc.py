@@ -9,8 +9,8 @@ import world_models.ensemble
 from agents.offpolicy import OffPolicyAgent
 from testbed.collect import Collector
 from testbed.errors import UserError
+from testbed.loop import make_agent, resolve, train
 from testbed.tasks import TASKS
-from testbed.train import make_agent, resolve, train
 from testbed.types import Budget
 from world_models.common import NotFittedError
 

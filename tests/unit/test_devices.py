@@ -11,8 +11,8 @@ from demos import dataset as ds
 from demos.experts import scripted_expert
 from testbed.collect import Collector
 from testbed.errors import UserError
+from testbed.loop import choose_device, make_agent, movable, resolve
 from testbed.tasks import get_task
-from testbed.train import choose_device, make_agent, movable, resolve
 from testbed.types import Budget
 
 DEMOS = "fetch-reach/device-test-v0"

@@ -95,8 +95,8 @@ def test_goal_rewards_are_refused():
 
 
 def test_pilco_serves_dmc_and_reach_but_not_hand(tmp_path):
+    from testbed.loop import resolve
     from testbed.registry import get_agent
-    from testbed.train import resolve
     from testbed.types import Budget
 
     spec = get_agent("pilco")

@@ -142,7 +142,7 @@ def test_sac_soft_targets_are_not_clipped_at_zero():
 def test_device_is_one_run_setting_checked_up_front(tmp_path):
     from pathlib import Path
 
-    from testbed.train import make_agent, resolve
+    from testbed.loop import make_agent, resolve
 
     run = resolve("FetchReach", "ddpg_her", 0, ["device=cpu"], Budget(epochs=1), Path("unused"))
     agent = make_agent(run)

@@ -7,7 +7,7 @@ import pytest
 from agents.offpolicy import OffPolicyConfig
 from testbed import settings
 from testbed.errors import UserError
-from testbed.train import TrainConfig, from_run_dir, resolve
+from testbed.loop import TrainConfig, from_run_dir, resolve
 from testbed.types import Budget
 from tests.helpers import cli
 
@@ -90,7 +90,7 @@ def test_ddpg_her_ships_tuned_multi_worker_settings_but_not_for_reach():
 
 
 def test_her_bc_ships_the_reference_recipe_and_keeps_its_own_defaults():
-    from testbed.train import resolve
+    from testbed.loop import resolve
     from testbed.types import Budget
 
     ref = resolve("FetchPickAndPlace", "her_bc", 0, ["settings=reference", "demos=x"], Budget(epochs=1), Path("u"))

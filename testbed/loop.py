@@ -18,6 +18,7 @@ from testbed import settings as settings_mod
 from testbed.collect import Collector
 from testbed.config import build, split_overrides, to_dict
 from testbed.errors import UserError
+from testbed.policy import save_policy
 from testbed.registry import AgentSpec, get_agent
 from testbed.seeding import seed_everything
 from testbed.tasks import Task, get_task
@@ -165,7 +166,13 @@ def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], bu
 
 def from_run_dir(run_dir: Path) -> Run:
     """Rebuild the Run recorded in run_dir/config.json."""
-    cfg = runs.read_config(run_dir)
+    return run_from_config(runs.read_config(run_dir), run_dir)
+
+
+def run_from_config(cfg: dict[str, Any], run_dir: Path) -> Run:
+    """Rebuild the Run a config.json records (read from run_dir, or carried in a policy file)."""
+    if not isinstance(cfg, dict):
+        raise UserError(f"{run_dir}: its config is not a table of task, agent, seed, ...")
     try:
         spec = get_agent(cfg["agent"])
         budget = recorded_budget(cfg["budget"], run_dir)
@@ -325,9 +332,10 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
                 **stats.losses,
             })
         wall, cpu = wall_before + time.perf_counter() - start, cpu_before + time.process_time() - cpu_start
+        save_policy(run.run_dir / "policy.pt", run.config(), agent_state := agent.state_dict())
         runs.save_checkpoint(run.run_dir, {
             "format": 1, "task": run.task.name, "agent_name": run.spec.name, "seed": run.seed,
-            "agent": agent.state_dict(), "collector": collector.state_dict(),
+            "agent": agent_state, "collector": collector.state_dict(),
             "torch_rng": torch.get_rng_state(), "metrics": rows, "wall_s": wall, "cpu_s": cpu,
             **({"cuda_rng": torch.cuda.get_rng_state_all()} if torch.cuda.is_initialized() else {}),
         })
