@@ -26,7 +26,9 @@ def train(task: str, agent: str, *, seed: int = 0, steps: int | None = None, epo
           eval_every: int | None = None, until: float | None = None, out: str | Path | None = None,
           demos: str | None = None, **settings: Any) -> Path:
     """Train one agent on one task as `testbed train` does (settings are its field=value overrides, e.g.
-    n_step=3 or settings="tuned"); returns the run folder. Bad input raises testbed.errors.UserError."""
+    n_step=3 or settings="tuned"); returns the run folder. The envs step in this process (n_workers=0) unless
+    settings say otherwise, so it runs from a notebook or a script without a main guard. Bad input raises
+    testbed.errors.UserError."""
     from testbed import runs
     from testbed.config import check_seed
     from testbed.errors import UserError
@@ -41,6 +43,7 @@ def train(task: str, agent: str, *, seed: int = 0, steps: int | None = None, epo
     run_dir = Path(out) if out is not None else runs.default_run_dir(task, agent, check_seed(seed))
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise UserError(f"out {run_dir} already exists and is not empty; choose another folder")
+    settings = {"n_workers": 0, **settings}
     overrides = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in settings.items()]
     run = resolve(task, agent, check_seed(seed), overrides + ([f"demos={demos}"] if demos else []), budget, run_dir)
     run_training(run)
@@ -50,7 +53,8 @@ def train(task: str, agent: str, *, seed: int = 0, steps: int | None = None, epo
 def compare(preset: str = "families", *, out: str | Path | None = None, jobs: int = 0, **settings: Any
             ) -> list[dict[str, str]]:
     """Run a compare preset as `testbed compare --preset` does (settings: field=value for every run) and return
-    the rows of its results.csv (one per run and test policy)."""
+    the rows of its results.csv (one per run and test policy). Its cells run in worker processes: call it
+    under `if __name__ == "__main__":` in a script, as Python's multiprocessing asks."""
     import csv
     import os
 
