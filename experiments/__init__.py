@@ -88,7 +88,7 @@ def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | 
     console.print(f"compare {chosen.name}: {len(todo)} runs, {where}, into {report_dir}")
     # what is left of each cell, so a resumed grid's ETA does not count the finished work as fast progress
     weights = {(t, a, s): hours_left(chosen, t, a, s, cell_dir(report_dir, t, a, s)) for t, a, s in todo}
-    progress = GridProgress(len(todo), console.print, weights=weights)
+    progress = GridProgress(len(todo), console.print, weights=weights, jobs=jobs)
     if backend == "ray":
         from experiments.ray_grid import run_grid_ray
 

@@ -16,12 +16,15 @@ class GridProgress:
 
     The ETA goes at the pace of the finished cells, weighted by what each cell is expected to cost
     (`weights`, e.g. the dry run's CPU-hours; 1 each when not given): elapsed x (weight of the cells not
-    finished / weight of those finished). Until a cell finishes there is no ETA."""
+    finished / weight of those finished). Until a cell finishes it is the weights' CPU-hours over `jobs`
+    (the measured rates of experiments/rates.toml), when both are given; else there is none."""
 
     def __init__(self, total: int, say: Callable[[str], Any], clock: Callable[[], float] = time.monotonic,
-                 weights: dict[Cell, float] | None = None) -> None:
+                 weights: dict[Cell, float] | None = None, jobs: int = 0) -> None:
         self.total, self.say, self.clock = total, say, clock
         self.weights = weights or {}
+        self.jobs = jobs
+        """cells at a time; with weights in CPU-hours it gives an ETA from the rates before any cell finishes"""
         self.start = clock()
         self.done: set[Cell] = set()
         self.failed: dict[Cell, str] = {}
@@ -53,8 +56,12 @@ class GridProgress:
 
     def eta_s(self) -> float | None:
         finished = self.done | set(self.failed)
-        if not finished or len(finished) == self.total:
+        if len(finished) == self.total:
             return None
+        if not finished:  # no pace yet: the measured rates' CPU-hours shared by the jobs, less the time spent
+            if not (self.jobs and self.weights):
+                return None
+            return max(0.0, sum(self.weights.values()) * 3600.0 / self.jobs - (self.clock() - self.start))
         everything = sum(self.weights.values()) + (self.total - len(self.weights))  # unweighted cells count 1
         behind = sum(self.weights.get(c, 1.0) for c in finished)
         if behind <= 0:  # only cells that had nothing left (a resumed grid): no pace yet

@@ -56,3 +56,14 @@ def test_cells_with_nothing_left_give_no_pace_until_real_work_finishes():
 def test_the_longest_cells_go_first():
     progress = GridProgress(3, lambda _: None, Clock(), weights={A: 1.0, B: 8.0})
     assert progress.longest_first([A, B, C]) == [B, A, C]  # C has no weight: 1, after A (stable)
+
+
+def test_before_any_cell_finishes_the_eta_comes_from_the_rates():
+    """Weights in CPU-hours and 2 jobs: 3 CPU-hours of cells take 1.5 h, less the time already spent."""
+    clock = Clock()
+    lines: list[str] = []
+    progress = GridProgress(3, lines.append, clock, weights={A: 1.0, B: 1.5, C: 0.5}, jobs=2)
+    progress.update(running={A, B})
+    assert progress.eta_s() == 1.5 * 3600 and lines[-1].endswith("; ETA 90 min")
+    clock.t = 1800.0
+    assert progress.eta_s() == 3600.0
