@@ -64,6 +64,6 @@ def test_before_any_cell_finishes_the_eta_comes_from_the_rates():
     lines: list[str] = []
     progress = GridProgress(3, lines.append, clock, weights={A: 1.0, B: 1.5, C: 0.5}, jobs=2)
     progress.update(running={A, B})
-    assert progress.eta_s() == 1.5 * 3600 and lines[-1].endswith("; ETA 90 min")
+    assert progress.eta_s() == 1.5 * 3600 and lines[-1].endswith("; ETA 1.5 h")
     clock.t = 1800.0
     assert progress.eta_s() == 3600.0
