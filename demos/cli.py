@@ -122,6 +122,10 @@ def check(clean: bool = typer.Option(False, "--clean", help="delete the leftover
         else:
             bad += 1
             console.print(f"leftover: {left} (a killed `demos collect`; `testbed demos check --clean` deletes it)")
+    for dataset_id in ds.unlisted():
+        bad += 1
+        console.print(f"unreadable: {dataset_id} (its data/metadata.json is empty, cut short or missing, so Minari "
+                      f"does not list it); `rm -r {Path(ds.datasets_path()) / dataset_id}` removes it")
     ids = sorted(minari.list_local_datasets())
     for dataset_id in ids:
         try:

@@ -194,6 +194,14 @@ def leftovers() -> list[Path]:
     return out
 
 
+def unlisted() -> list[str]:
+    """Ids of dataset folders in the store that Minari does not list (its metadata.json is empty, cut short
+    or missing), so `demos check` names them instead of counting past them."""
+    root = Path(datasets_path())
+    found = {str(d.parent.relative_to(root)) for d in root.glob("**/data") if d.is_dir()} if root.is_dir() else set()
+    return sorted(i for i in found - local_ids() if not i.startswith(STAGING))  # staging: a write under way
+
+
 def load(dataset_id: str) -> Any:
     """minari.load_dataset, with a UserError for a missing or unreadable dataset."""
     import minari

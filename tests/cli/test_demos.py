@@ -74,6 +74,17 @@ def test_corrupt_dataset_is_one_clear_line(store, tmp_path):
     assert res.returncode == 2 and "corrupt" in res.stderr and "Traceback" not in res.stderr
 
 
+def test_a_dataset_with_an_empty_metadata_file_is_named_by_check(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
+    res = cli("demos", "collect", "--task", "FetchReach", "--episodes", "2", "--id", "fetch-reach/empty-v0")
+    assert res.returncode == 0, res.stderr
+    assert cli("demos", "check").returncode == 0
+    next((tmp_path / "store").rglob("metadata.json")).write_bytes(b"")
+    res = cli("demos", "check")
+    assert res.returncode == 1 and "unreadable: fetch-reach/empty-v0" in res.stdout, res.stdout + res.stderr
+    assert "0 datasets" in res.stdout and "1 problem" in res.stdout
+
+
 def test_the_plain_minari_recipe_replays_every_push_demo(tmp_path, monkeypatch):
     """What a Minari user writes: recover_environment() once, then per episode reset(seed=its seed) and the
     stored actions as they are (float32): all 40 FetchPush demos replay to 1e-5 (recorded in float64, 38 did);
