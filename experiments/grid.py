@@ -195,10 +195,11 @@ def check_held(preset: Preset, task: str, name: str, seed: int, run_dir: Path) -
     want = _resolve(preset, task, name, seed, run_dir, 2, eval_every(preset, task)).config()
     for key in SAME:
         a, b = held.get(key), want.get(key)
-        if key == "train" and isinstance(a, dict) and isinstance(b, dict):
-            a, b = ({k: v for k, v in d.items() if k not in WHERE} for d in (a, b))
-        if key == "agent_config" and parse_row(name).pretrain is not None and isinstance(a, dict):
-            b = {**b, **{k: a[k] for k in INHERITED if k in a}}  # the shape it took from its pretraining
+        if isinstance(a, dict) and isinstance(b, dict):  # fields added since the cell ran are not held against it
+            shared = (set(a) & set(b)) - set(WHERE)
+            if key == "agent_config" and parse_row(name).pretrain is not None:
+                shared -= set(INHERITED)  # the shape it took from its pretraining run
+            a, b = ({k: d[k] for k in shared} for d in (a, b))
         if json.dumps(a, sort_keys=True) != json.dumps(b, sort_keys=True):
             raise UserError(f"--out {run_dir.parent.parent}: cell {task}/{name}/seed {seed} was trained with other "
                             f"{key} than this grid gives it; choose another folder (or the grid it was run with)")

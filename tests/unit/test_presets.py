@@ -114,3 +114,24 @@ def test_a_cells_hours_left_count_only_the_env_steps_its_folder_has_not_reached(
     runs.write_metrics(tmp_path, [{"epoch": 0, "env_steps": 5_000, "test_success_rate": 0.95}])
     assert hours_left(preset, task, agent, 0, tmp_path) == 0.0
     assert hours_left(replace(preset, until=None), task, agent, 0, tmp_path) == pytest.approx(0.75 * full)
+
+
+def test_a_grid_resumes_only_cells_trained_with_what_it_gives_them(tmp_path):
+    """A held cell of other settings is refused in one line; a field added to a config since the cell ran,
+    and where the cell ran (threads, workers), are not held against it."""
+    import json
+
+    from experiments.grid import check_held, eval_every
+
+    grid = make_grid("g", {"tasks": ["FetchPush"], "agents": ["ddpg_her@tuned"], "steps": 20000})
+    run_dir = tmp_path / "cell"
+    run_dir.mkdir()
+    config = _resolve(grid, "FetchPush", "ddpg_her@tuned", 0, run_dir, 2, eval_every(grid, "FetchPush")).config()
+    del config["agent_config"]["norm_goals"]  # a cell from before that field existed
+    config["train"]["torch_threads"] = 2
+    (run_dir / "config.json").write_text(json.dumps(config))
+    check_held(grid, "FetchPush", "ddpg_her@tuned", 0, run_dir)
+    config["agent_config"]["n_step"] = 1
+    (run_dir / "config.json").write_text(json.dumps(config))
+    with pytest.raises(UserError, match="was trained with other agent_config than this grid gives it"):
+        check_held(grid, "FetchPush", "ddpg_her@tuned", 0, run_dir)
