@@ -61,8 +61,8 @@ class Preset:
     agent_overrides: dict[str, tuple[str, ...]] = field(default_factory=dict)
     """extra overrides for some rows only, after `overrides` (e.g. how an MPC agent splits its budget)"""
     improvement: tuple[str, ...] = ()
-    """two rows X, Y whose probability of improvement P(X > Y) the report gives (default: every row
-    against the grid's first)"""
+    """two rows X, Y whose probability of improvement P(X > Y) the report gives, or "*", Y for every row
+    against Y (default: every row against the grid's first)"""
     until: float | None = None
     """stop each run at its first test with success >= until (1.0: a run stops once solved); the report
     holds a stopped run's last success to the end of the budget"""
@@ -179,6 +179,10 @@ def make_grid(name: str, data: dict[str, Any]) -> Preset:
     stop = data.get("stop_early", {})
     if not isinstance(stop, dict):
         raise UserError(f"grid {name}: stop_early must be a table of row = env steps")
+    strays = sorted(set(data.get("improvement", [])) - set(agents) - {"*"}) if isinstance(
+        data.get("improvement", []), list) else []
+    if strays:
+        raise UserError(f"grid {name}: improvement names {', '.join(strays)}, not a row of the grid")
     for table, what in ((per_agent, "agent_overrides"), (stop, "stop_early")):
         strays = sorted(set(table) - set(agents))
         if strays:

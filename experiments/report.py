@@ -203,14 +203,20 @@ def aggregate(groups: list[Group], preset: Preset) -> list[str]:
 
 def improvement(groups: list[Group], preset: Preset) -> list[str]:
     """P(X > Y) of final success with its 95% interval, per task and averaged over the tasks: the grid's
-    pair of rows (`improvement`), else every row against the grid's first."""
+    pair of rows (`improvement = ["X", "Y"]`; ["*", "Y"]: every row against Y), else every row against the
+    grid's first."""
     labels = list(dict.fromkeys(g.view.label for g in groups))
 
     def of_row(name: str) -> list[str]:
         return [v for v in labels if any(g.view.label == v and g.row.name == name for g in groups)]
 
-    xs, ys = (of_row(preset.improvement[0]), of_row(preset.improvement[1])[:1]) if preset.improvement else \
-        (labels[1:], labels[:1])
+    if preset.improvement and preset.improvement[0] == "*":  # every row against the named one
+        ys = of_row(preset.improvement[1])[:1]
+        xs = [v for v in labels if v not in ys]
+    elif preset.improvement:
+        xs, ys = of_row(preset.improvement[0]), of_row(preset.improvement[1])[:1]
+    else:
+        xs, ys = labels[1:], labels[:1]
     lines = []
     for task in [*preset.tasks, None]:
         for y in ys:

@@ -111,3 +111,12 @@ def test_mpc_value_reports_its_plans_and_its_actor_as_two_rows(tmp_path):
     assert [(g.view.label, g.view.family, round(g.final()["iqm"], 6)) for g in groups] == [
         ("mpc_value@tuned [actor; reach-shaped plans]", "model-free", 0.7),
         ("mpc_value@tuned [plans; reach-shaped plans]", "model-based", 0.5)]
+
+
+def test_every_row_against_a_named_one(tmp_path):
+    grid = _grid(tmp_path, improvement=["*", "her_bc"])
+    write_report(grid, tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    assert "| all tasks | ddpg_her | her_bc | 0.00 [0.00, 0.00] |" in md and "| her_bc | ddpg_her |" not in md
+    with pytest.raises(UserError, match="improvement names ppo, not a row"):
+        make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "steps": 1, "improvement": ["ppo", "*"]})
