@@ -8,7 +8,6 @@ import multiprocessing as mp
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, fields
-from fnmatch import fnmatchcase
 from pathlib import Path
 
 from experiments.presets import Preset
@@ -98,7 +97,7 @@ def eval_every(preset: Preset, task: str) -> int:
             raise UserError(f"row {name!r}: agent {row.agent!r} has no fixed epoch size; a grid cannot test it "
                             "at the same env steps as the other rows")
         sizes[name] = size
-    every = _by_task_or_none(preset, task)
+    every = preset.task_eval_every(task)
     if not every:
         return math.lcm(*[s for s in sizes.values() if s]) if any(sizes.values()) else preset.task_steps(task)
     off = [f"{n} ({s:,})" for n, s in sizes.items() if s and every % s]
@@ -107,14 +106,6 @@ def eval_every(preset: Preset, task: str) -> int:
                         f"epoch of {', '.join(off)}; choose a multiple of every row's epoch, or change their "
                         "n_cycles")
     return every
-
-
-def _by_task_or_none(preset: Preset, task: str) -> int | None:
-    value = None
-    for pattern, v in preset.eval_every.items():
-        if fnmatchcase(task, pattern):
-            value = v
-    return value
 
 
 def _run_cell(task: str, name: str, seed: int, preset: Preset, run_dir: Path, jobs: int) -> tuple[str, str, int]:

@@ -76,6 +76,11 @@ class Preset:
         """The task's budget in env steps."""
         return _by_task(self.steps, task, "steps", self.name)
 
+    def task_eval_every(self, task: str) -> int | None:
+        """The grid's test interval on the task, or None where it gives none (then the rows' epochs decide)."""
+        matched = [v for pattern, v in self.eval_every.items() if fnmatchcase(task, pattern)]
+        return matched[-1] if matched else None
+
     def row_steps(self, task: str, row: str) -> int:
         """The env steps a row trains on the task: the task's budget, or less where the row stops early."""
         return min(self.task_steps(task), self.stop_early.get(row, self.task_steps(task)))

@@ -131,8 +131,8 @@ def answer(groups: list[Group], preset: Preset) -> list[str]:
         reach = [g for g in full if g.hours_to()["iqm"] is not None]
         if reach:
             quick = min(reach, key=lambda g: g.hours_to()["iqm"])
-            hours.append(f"{task}: {quick.view.label} ({quick.view.family}, "
-                         f"{fmt_interval(quick.hours_to(), 'hours').split(' ')[0]} CPU-h)")
+            spent = fmt_hours(quick.hours_to()["iqm"])
+            hours.append(f"{task}: {quick.view.label} ({quick.view.family}, {spent} CPU-h)")
         else:
             hours.append(f"{task}: no row within its budget")
     if not steps:
