@@ -18,7 +18,7 @@ import torch
 from agents.nets import ACTIVATIONS, INIT_NORMS, INITS, one_thread
 from agents.rules import RULES, Nets, target_min
 from testbed.collect import Collector
-from testbed.config import require_positive
+from testbed.config import require_at_most, require_positive
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.replay import PRIORITIES, EpisodeReplay, HerConfig, WorkerReplays
@@ -145,6 +145,8 @@ class OffPolicyConfig:
         for name in ("random_eps",):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1]")
+        require_at_most(self, batch_size=1_000_000, hidden=16_384, layers=64, n_batches=100_000, workers=64,
+                        n_critics=64, n_step=1_000)
         if self.buffer_size > MAX_BUFFER:
             raise ValueError(f"buffer_size must be <= {MAX_BUFFER:,} transitions, got {self.buffer_size:,}")
         for name in ("noise_eps", "action_l2", "target_noise", "target_noise_clip", "anchor"):

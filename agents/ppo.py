@@ -16,7 +16,7 @@ from torch import nn
 
 from agents.nets import ACTIVATIONS, INIT_NORMS, mlp, one_thread
 from testbed.collect import Collector
-from testbed.config import require_positive
+from testbed.config import require_at_most, require_positive
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
@@ -69,6 +69,8 @@ class PPOConfig:
         if self.init_norm not in INIT_NORMS:
             raise ValueError(f"init_norm must be one of {', '.join(INIT_NORMS)}, got {self.init_norm!r}")
         require_positive(self, "rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers")
+        require_at_most(self, rollouts_per_cycle=10_000, update_epochs=10_000, minibatch=1_000_000, hidden=16_384,
+                        layers=64)
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.lr > 0):
             raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
         if not (self.max_grad_norm > 0 and self.vf_coef > 0 and self.ent_coef >= 0 and self.n_cycles >= 0):

@@ -67,6 +67,14 @@ def require_positive(cfg: Any, *names: str) -> None:
             raise ValueError(f"{name} must be >= 1")
 
 
+def require_at_most(cfg: Any, **limits: int) -> None:
+    """Raise ValueError naming the first of cfg's fields above its limit: sizes past these take the machine
+    down (memory without end, a segfault at 100,000 threads) before any error would say why."""
+    for name, limit in limits.items():
+        if getattr(cfg, name) > limit:
+            raise ValueError(f"{name} must be <= {limit:,}, got {getattr(cfg, name):,}")
+
+
 def split_overrides(pairs: list[str], classes: dict[str, type]) -> dict[str, dict[str, Any]]:
     """Parse `field=value` strings and route each to the config class that declares the field.
 

@@ -16,7 +16,7 @@ import torch
 from testbed import grasp, runs
 from testbed import settings as settings_mod
 from testbed.collect import Collector
-from testbed.config import build, split_overrides, to_dict
+from testbed.config import build, require_at_most, split_overrides, to_dict
 from testbed.errors import UserError
 from testbed.policy import save_policy
 from testbed.registry import AgentSpec, get_agent
@@ -30,11 +30,11 @@ class TrainConfig:
     """Settings of the training run itself, shared by every agent."""
 
     n_envs: int = 2
-    """envs stepped together in each rollout (baselines HER: 2 per worker)"""
+    """envs stepped together in each rollout (baselines HER: 2 per worker); 1-1,024"""
     n_workers: int = 1
-    """extra processes stepping envs beside the main one (0: all in this process)"""
+    """extra processes stepping envs beside the main one (0: all in this process); 0-64"""
     n_test: int = 10
-    """test episodes with the deterministic policy after every epoch"""
+    """test episodes with the deterministic policy at every test; 1-100,000"""
     torch_threads: int = 1
     """torch intra-op threads (0 = one per core). One is the default: with two, updates on 2 cores are only
     ~15% faster, and any other busy process makes OpenMP's spinning threads up to 10x slower"""
@@ -52,6 +52,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0:
             raise ValueError("n_envs and n_test must be >= 1, n_workers and torch_threads >= 0")
+        require_at_most(self, n_envs=1024, n_workers=64, n_test=100_000, torch_threads=256)
         if not 0.0 <= self.grasp_starts <= 1.0:
             raise ValueError(f"grasp_starts is a fraction of training episodes in [0, 1], got {self.grasp_starts}")
         if self.device not in DEVICES:
