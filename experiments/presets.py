@@ -102,6 +102,10 @@ def _by_task(table: dict[str, int], task: str, what: str, grid: str) -> int:
 ORDERS = ("longest", "listed")
 
 
+MAX_SEEDS = 1_000
+"""seeds one grid may name (a range of 10^8 took gigabytes before anything was checked)"""
+
+
 def parse_seeds(spec: Any) -> tuple[int, ...]:
     """Seeds from "0-4", "0,3,7", an int or a list of ints; each in [0, 2**32)."""
     try:
@@ -118,6 +122,8 @@ def parse_seeds(spec: Any) -> tuple[int, ...]:
                 a, b = int(lo), int(hi) if hi else int(lo)
                 if b < a:
                     raise UserError(f"seeds {part.strip()!r}: the range runs backwards; write low-high, e.g. 0-4")
+                if b - a + 1 + len(seeds) > MAX_SEEDS:
+                    raise UserError(f"seeds {spec!r}: at most {MAX_SEEDS:,} seeds in one grid")
                 seeds += range(a, b + 1)
     except ValueError:
         raise UserError(f"seeds {spec!r}: expected a range like 0-4, a list like 0,3,7, or ints") from None

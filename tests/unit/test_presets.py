@@ -135,3 +135,11 @@ def test_a_grid_resumes_only_cells_trained_with_what_it_gives_them(tmp_path):
     (run_dir / "config.json").write_text(json.dumps(config))
     with pytest.raises(UserError, match="was trained with other agent_config than this grid gives it"):
         check_held(grid, "FetchPush", "ddpg_her@tuned", 0, run_dir)
+
+
+def test_a_huge_seed_range_is_refused_at_once():
+    from experiments.presets import parse_seeds
+
+    with pytest.raises(UserError, match="at most 1,000 seeds"):
+        parse_seeds("0-100000000")
+    assert parse_seeds("0-2,7") == (0, 1, 2, 7)
