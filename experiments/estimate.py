@@ -9,6 +9,7 @@ from typing import Any
 from experiments.grid import cells, parse_row
 from experiments.presets import Preset
 from testbed import runs
+from testbed.errors import UserError
 from testbed.tasks import TASKS
 
 RATES = tomllib.loads((Path(__file__).parent / "rates.toml").read_text())["rates"]
@@ -32,7 +33,7 @@ def _rows(run_dir: Path) -> list[dict[str, Any]]:
     the ETA)."""
     try:
         return runs.read_metrics(run_dir)
-    except (OSError, ValueError):
+    except (OSError, ValueError, UserError):
         return []
 
 

@@ -172,7 +172,10 @@ def train(
             overrides = inherited_overrides(source, get_agent(agent), overrides) + overrides
         run = resolve(task, agent, seed, overrides, budget, run_dir)
         run.init_from = str(init_from) if init_from is not None else None
-    done = runs.read_metrics(run.run_dir) if resume else []
+    try:  # the rows so far, for the bar; a damaged metrics.csv is rewritten from the checkpoint on resume
+        done = runs.read_metrics(run.run_dir) if resume else []
+    except UserError:
+        done = []
     bar = _Progress(run.budget, done)
     with bar.progress:
         rows = run_training(run, resume=resume is not None, on_epoch=bar)

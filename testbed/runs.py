@@ -126,11 +126,22 @@ def write_metrics(run_dir: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, float]]:
+    """metrics.csv's rows as numbers; a row that is cut short or not numbers is a UserError naming it."""
     path = run_dir / "metrics.csv"
     if not path.exists():
         return []
-    with open(path) as f:
-        return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
+    rows = []
+    try:
+        with open(path, newline="") as f:
+            for i, row in enumerate(csv.DictReader(f), start=2):
+                if None in row or None in row.values():  # more or fewer fields than the header
+                    raise ValueError(i)
+                rows.append({k: float(v) for k, v in row.items() if v != ""})
+    except (ValueError, csv.Error, UnicodeDecodeError) as e:
+        line = e.args[0] if e.args and isinstance(e.args[0], int) else len(rows) + 2
+        raise UserError(f"{path} is damaged at line {line} (not a row of numbers); restore it from the run's "
+                        "checkpoint with `testbed train --resume`, or start a new run") from None
+    return rows
 
 
 RAW_DTYPES = frozenset(np.dtype(t) for t in

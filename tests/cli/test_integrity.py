@@ -283,3 +283,20 @@ def test_a_checkpoint_of_another_seed_or_task_is_refused_by_resume_and_eval(tmp_
         _assert_clean_error(cli("train", "--resume", str(target), "--epochs", "2"), needle)
         _assert_clean_error(cli("eval", str(target), "--episodes", "1"), needle)
         assert (target / "metrics.csv").read_bytes() == before
+
+
+def test_a_damaged_last_row_of_metrics_is_one_line_and_resume_restores_it(tmp_path):
+    out = tmp_path / "run"
+    assert cli("train", *B, "--epochs", "1", "--out", str(out)).returncode == 0
+    good = (out / "metrics.csv").read_text()
+    with open(out / "metrics.csv", "a") as f:
+        f.write("2,garbage\n")
+    res = cli("train", "--resume", str(out), "--epochs", "1")  # the checkpoint holds the rows: rewritten
+    assert res.returncode == 0, res.stderr
+    assert (out / "metrics.csv").read_text() == good
+    from testbed import runs
+    from testbed.errors import UserError
+
+    (out / "metrics.csv").write_text(good + "2,garbage\n")
+    with pytest.raises(UserError, match="is damaged at line 3"):
+        runs.read_metrics(out)
