@@ -1,17 +1,17 @@
 """Presets, the grid runner and the report. Importing this registers presets and `compare` in testbed."""
 
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from experiments.estimate import hours_left, print_estimate
-from experiments.grid import cell_dir, cells, check_cells, collect_demos, prepare, run_grid
+from experiments.grid import _takes_demos, cell_dir, cells, check_cells, collect_demos, prepare, run_grid
 from experiments.presets import PRESETS, Preset, load_grid, make_grid
 from experiments.progress import GridProgress
 from experiments.report import write_report
 from experiments.rows import parse_row
 from testbed.errors import UserError
-from testbed.registry import COMMANDS, get_agent
+from testbed.registry import COMMANDS
 from testbed.registry import PRESETS as REGISTERED
 
 CLI_STEPS = 100_000
@@ -37,8 +37,7 @@ def choose_grid(preset: str, grid: Path | None, tasks: str | None, agents: str |
         if steps < 1:
             raise UserError(f"--steps must be >= 1 (env steps per run), got {steps}")
         names = [parse_row(a) for a in agents.split(",") if a]
-        takes_demos = any("demos" in {f.name for f in fields(get_agent(p.agent).config_cls)}
-                          for r in names for p in (r, r.pretrain) if p is not None)
+        takes_demos = any(_takes_demos(p.agent) for r in names for p in (r, r.pretrain) if p is not None)
         chosen = make_grid("custom", {"summary": "a grid from the command line", "tasks": tasks, "agents": agents,
                                       "seeds": seeds, "steps": steps,
                                       "demo_episodes": DEMO_EPISODES if takes_demos else 0})

@@ -27,7 +27,8 @@ def cell_dir(report_dir: Path, task: str, row: str, seed: int) -> Path:
 
 def pretrain_dir(report_dir: Path, task: str, row: str, seed: int) -> Path:
     """Where a row's pretraining run (the `bc` of `bc>ddpg_her`) lives, beside the row's own run."""
-    return cell_dir(report_dir, task, row, seed).with_name(cell_dir(report_dir, task, row, seed).name + "__pretrain")
+    own = cell_dir(report_dir, task, row, seed)
+    return own.with_name(own.name + "__pretrain")
 
 
 def cells(preset: Preset) -> list[tuple[str, str, int]]:
@@ -166,8 +167,9 @@ def prepare(preset: Preset, report_dir: Path) -> None:
             json.loads(marker.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError, OSError):
             raise UserError(f"--out {report_dir}: its preset.json is corrupt; choose another folder") from None
+        every = {task: eval_every(preset, task) for task in preset.tasks}  # resolves every row: once per task
         for task, name, seed in cells(preset):
-            check_held(preset, task, name, seed, cell_dir(report_dir, task, name, seed))
+            check_held(preset, task, name, seed, cell_dir(report_dir, task, name, seed), every[task])
     report_dir.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(asdict(preset), indent=2))
 
@@ -178,12 +180,12 @@ WHERE = ("n_workers", "torch_threads", "device")
 """run settings that say where a cell ran, not what it learned: a cell may resume elsewhere"""
 
 
-def check_held(preset: Preset, task: str, name: str, seed: int, run_dir: Path) -> None:
+def check_held(preset: Preset, task: str, name: str, seed: int, run_dir: Path, every: int) -> None:
     """UserError unless the cell in run_dir (if any) was trained with what the grid gives it now."""
     if not (run_dir / "config.json").exists():
         return
     held = runs.read_config(run_dir)
-    want = _resolve(preset, task, name, seed, run_dir, 2, eval_every(preset, task)).config()
+    want = _resolve(preset, task, name, seed, run_dir, 2, every).config()
     for key in SAME:
         a, b = held.get(key), want.get(key)
         if isinstance(a, dict) and isinstance(b, dict):  # fields added since the cell ran are not held against it
@@ -194,7 +196,7 @@ def check_held(preset: Preset, task: str, name: str, seed: int, run_dir: Path) -
         if json.dumps(a, sort_keys=True) != json.dumps(b, sort_keys=True):
             raise UserError(f"--out {run_dir.parent.parent}: cell {task}/{name}/seed {seed} was trained with other "
                             f"{key} than this grid gives it; choose another folder (or the grid it was run with)")
-    if (held.get("budget") or {}).get("eval_every") != eval_every(preset, task):
+    if (held.get("budget") or {}).get("eval_every") != every:
         raise UserError(f"--out {run_dir.parent.parent}: cell {task}/{name}/seed {seed} was tested at other env "
                         "steps than this grid's; choose another folder")
 

@@ -130,11 +130,11 @@ def test_a_grid_resumes_only_cells_trained_with_what_it_gives_them(tmp_path):
     del config["agent_config"]["norm_goals"]  # a cell from before that field existed
     config["train"]["torch_threads"] = 2
     (run_dir / "config.json").write_text(json.dumps(config))
-    check_held(grid, "FetchPush", "ddpg_her@tuned", 0, run_dir)
+    check_held(grid, "FetchPush", "ddpg_her@tuned", 0, run_dir, eval_every(grid, "FetchPush"))
     config["agent_config"]["n_step"] = 1
     (run_dir / "config.json").write_text(json.dumps(config))
     with pytest.raises(UserError, match="was trained with other agent_config than this grid gives it"):
-        check_held(grid, "FetchPush", "ddpg_her@tuned", 0, run_dir)
+        check_held(grid, "FetchPush", "ddpg_her@tuned", 0, run_dir, eval_every(grid, "FetchPush"))
 
 
 def test_a_huge_seed_range_is_refused_at_once():
