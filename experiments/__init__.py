@@ -10,8 +10,9 @@ from experiments.presets import PRESETS, Preset, load_grid, make_grid
 from experiments.progress import GridProgress
 from experiments.report import write_report
 from experiments.rows import parse_row
+from experiments.tune_cli import tune
 from testbed.errors import UserError
-from testbed.registry import COMMANDS
+from testbed.registry import COMMANDS, SUBCOMMANDS
 from testbed.registry import PRESETS as REGISTERED
 
 CLI_STEPS = 100_000
@@ -133,3 +134,4 @@ BACKENDS = {"local": "one process per cell on this machine (the default; no Ray 
 REGISTERED.update(PRESETS)
 COMMANDS["compare"] = compare
 COMMANDS["report"] = report
+SUBCOMMANDS["tune"] = tune

@@ -276,7 +276,20 @@ def report(report_dir: Path = typer.Argument(..., help="a folder `testbed compar
 
 
 INTERRUPTED = 130
-INTERRUPT_HINT = "interrupted; a run continues from its last finished epoch with `testbed train --resume DIR`"
+INTERRUPT_HINTS = {
+    "train": "interrupted; the run continues from its last finished epoch with `testbed train --resume DIR`",
+    "compare": "interrupted; rerun the same `testbed compare` to go on: finished cells are kept, the others "
+               "resume from their last finished epoch",
+    "tune": "interrupted; rerun the same `testbed tune` to go on: finished trials are kept, a running one is "
+            "repeated from its last finished epoch",
+    "demos": "interrupted; no dataset was published (a dataset is written whole or not at all)",
+}
+"""what a Ctrl-C or SIGTERM leaves, per command; the others print plain `interrupted`"""
+
+
+def interrupt_hint(argv: list[str]) -> str:
+    command = next((a for a in argv if not a.startswith("-")), "")
+    return INTERRUPT_HINTS.get(command, "interrupted")
 
 
 def _terminate(signum: int, frame: object) -> None:
@@ -288,11 +301,14 @@ def main() -> None:
     signal.signal(signal.SIGTERM, _terminate)
     load_plugins()
     for name, sub in SUBCOMMANDS.items():
-        app.add_typer(sub, name=name)
+        if isinstance(sub, typer.Typer):
+            app.add_typer(sub, name=name)
+        else:  # one command, which may take extra field=value arguments
+            app.command(name=name, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(sub)
     try:
         rc = app(standalone_mode=False)  # returns the code of a typer.Exit; typer turns Ctrl-C into 130
         if rc == INTERRUPTED:
-            print(INTERRUPT_HINT, file=sys.stderr)
+            print(interrupt_hint(sys.argv[1:]), file=sys.stderr)
         sys.exit(rc if isinstance(rc, int) else 0)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -304,7 +320,7 @@ def main() -> None:
     except (typer.Exit, SystemExit) as e:
         sys.exit(getattr(e, "exit_code", getattr(e, "code", 0)))
     except (typer.Abort, KeyboardInterrupt):
-        print(INTERRUPT_HINT, file=sys.stderr)
+        print(interrupt_hint(sys.argv[1:]), file=sys.stderr)
         sys.exit(INTERRUPTED)
     except typer.TyperException as e:  # usage errors of the parser: bad option values, unknown options
         message = e.format_message() if hasattr(e, "format_message") else str(e)

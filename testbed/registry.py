@@ -42,7 +42,8 @@ PRESETS: dict[str, Any] = {}
 COMMANDS: dict[str, Callable[..., Any]] = {}
 """Extra CLI actions registered by plugins (e.g. "compare"), looked up by the CLI by name."""
 SUBCOMMANDS: dict[str, Any] = {}
-"""Typer apps registered by plugins, mounted by the CLI as `testbed <name> ...` (e.g. "demos")."""
+"""Typer apps (or single command functions) registered by plugins, mounted by the CLI as `testbed <name> ...`
+(e.g. "demos", "tune")."""
 
 
 def register_agent(spec: AgentSpec) -> None:

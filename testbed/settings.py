@@ -10,8 +10,9 @@ configs. Patterns apply in file order, so a later, narrower table wins over an e
     [tuned.FetchPush]
     batch_size = 1024
 
-`settings=NAME` on the command line picks a set (default `tuned`; `defaults` applies none); the
-command line's own `field=value` overrides win over every set.
+`settings=NAME` on the command line picks a set (default `tuned`; `defaults` applies none);
+`settings=FILE.toml` the one set of a file of the same form (as `testbed tune` writes), and
+`settings=FILE.toml:NAME` a set of it. The command line's own `field=value` overrides win over every set.
 """
 
 from __future__ import annotations
@@ -48,9 +49,30 @@ def names(path: Path | None) -> list[str]:
     return [NONE, *[n for n in load(path) if n != NONE]]
 
 
+def locate(own: Path | None, choice: str) -> tuple[Path | None, str]:
+    """The file and the set a `settings=` choice names: NAME (a set of the agent's own file `own`),
+    FILE.toml (the file's one set) or FILE.toml:NAME. A missing file, or FILE.toml of several sets: UserError."""
+    stem, dot, name = choice.partition(".toml")
+    if not dot or (name and not name.startswith(":")):
+        return own, choice
+    path, name = Path(stem + dot), name.removeprefix(":")
+    if not path.is_file():
+        raise UserError(f"settings={choice}: no settings file {path}")
+    sets = load(path)
+    if not name:
+        if len(sets) != 1:
+            raise UserError(f"settings={choice}: {path} holds {len(sets)} sets ({', '.join(sets) or 'none'}); "
+                            f"name one as settings={path}:NAME")
+        name = next(iter(sets))
+    if name not in sets:
+        raise UserError(f"settings={choice}: {path} has no set {name!r}; its sets: {', '.join(sets)}")
+    return path, name
+
+
 def pick(path: Path | None, task: str, name: str = DEFAULT) -> dict[str, Any]:
-    """The fields set `name` gives on `task`, later patterns over earlier ones. Unknown set: UserError
-    (except `tuned`, which an agent without tuned settings simply lacks)."""
+    """The fields set `name` gives on `task`, later patterns over earlier ones; `name` may name a file
+    (locate). Unknown set: UserError (except `tuned`, which an agent without tuned settings simply lacks)."""
+    path, name = locate(path, name)
     sets = load(path)
     if name == NONE or (name == DEFAULT and name not in sets):
         return {}

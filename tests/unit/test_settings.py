@@ -99,3 +99,18 @@ def test_her_bc_ships_the_reference_recipe_and_keeps_its_own_defaults():
     assert (cfg.random_eps, cfg.noise_eps, cfg.n_cycles) == (0.1, 0.1, 20)
     plain = resolve("FetchPickAndPlace", "her_bc", 0, ["demos=x"], Budget(epochs=1), Path("u")).agent_cfg
     assert (plain.batch_size, plain.demo_batch_size, plain.demo_her) == (256, 128, "none")  # today's recipe
+
+
+def test_a_set_from_a_file_of_its_own(tmp_path):
+    one = tmp_path / "best.toml"
+    one.write_text('[best."Fetch*"]\nbatch_size = 512\n')
+    assert settings.pick(None, "FetchPush", str(one)) == {"batch_size": 512}
+    assert settings.pick(None, "HandReach", f"{one}:best") == {}
+    two = tmp_path / "two.toml"
+    two.write_text('[a."*"]\nn_step = 3\n[b."*"]\nn_step = 5\n')
+    assert settings.pick(None, "FetchPush", f"{two}:b") == {"n_step": 5}
+    for choice, said in ((str(two), "holds 2 sets (a, b); name one"), (f"{two}:c", "has no set 'c'; its sets: a, b"),
+                         (str(tmp_path / "none.toml"), "no settings file")):
+        with pytest.raises(UserError, match="settings=") as e:
+            settings.pick(None, "FetchPush", choice)
+        assert said in str(e.value)
