@@ -49,14 +49,14 @@ for _spec in [
     AgentSpec("rlpd", "rl+demos", "RLPD: SAC + HER, every batch half demos, a LayerNorm critic ensemble (min of "
               "a random pair), one update per env step (Ball et al. 2023; --demos ID)", RLPDConfig,
               lambda task, cfg, seed: RLPDAgent(task, cfg, seed)),
-    AgentSpec("mpc_mlp", "model-based", "MPC (CEM) on a deterministic MLP dynamics model, refitted every epoch",
+    AgentSpec("mpc_mlp", "model-based", "MPC (iCEM) on a deterministic MLP dynamics model, refitted every epoch",
               MPCConfig, _mpc("mlp")),
-    AgentSpec("mpc_ensemble", "model-based", "PETS: MPC (CEM) on a probabilistic ensemble with trajectory sampling",
+    AgentSpec("mpc_ensemble", "model-based", "PETS: MPC (iCEM) on a probabilistic ensemble with trajectory sampling",
               MPCConfig, _mpc("ensemble")),
     AgentSpec("mpc_value", "model-based", "MPC (iCEM) on a learned ensemble, plans scored by reward + a HER critic's "
               "value at the horizon, warm-started by the actor (TD-MPC/LOOP style)", MPCValueConfig,
               lambda task, cfg, seed: MPCValueAgent(task, cfg, seed)),
-    AgentSpec("mpc_oracle", "model-based", "MPC (CEM) on the MuJoCo simulator itself: the upper bound of planning",
+    AgentSpec("mpc_oracle", "model-based", "MPC (iCEM) on the MuJoCo simulator itself: the upper bound of planning",
               OracleMPCConfig, _mpc("mujoco"), needs_states=True),
 ]:
     register_agent(_spec)

@@ -54,6 +54,8 @@ def agents(
             table.add_row(spec.name, spec.family, spec.summary)
         console.print(table)
         return
+    from rich.markup import escape
+
     from testbed import settings as settings_mod
     from testbed.config import field_docs, to_dict
     from testbed.loop import TrainConfig, resolve
@@ -73,7 +75,7 @@ def agents(
         docs = field_docs(cls)
         for f in dataclasses.fields(cls):
             value = repr(values[f.name]) if task else repr(f.default)
-            table.add_row(f.name + (" *" if f.name in shipped else ""), value, docs.get(f.name, ""))
+            table.add_row(f.name + (" *" if f.name in shipped else ""), escape(value), escape(docs.get(f.name, "")))
     console.print(table)
     console.print(f"named sets (settings=NAME): {', '.join(settings_mod.names(spec.settings_file))}; "
                   f"default {settings_mod.DEFAULT}")

@@ -40,8 +40,18 @@ class _CachedUtils:
         return getattr(self._utils, name)
 
 
+CHECKED = ("1.4.",)
+"""gymnasium-robotics versions whose robot_get_obs this stands in for (tests/unit/test_collect.py compares
+the observations); envs of any other version pass through unpatched"""
+
+
 def speed_up(env: Any) -> Any:
-    """Patch an unwrapped gymnasium-robotics MuJoCo env in place; returns it. Others pass through."""
+    """Patch an unwrapped gymnasium-robotics MuJoCo env in place; returns it. Others, and envs of a version
+    not in CHECKED, pass through."""
+    import gymnasium_robotics
+
+    if not gymnasium_robotics.__version__.startswith(CHECKED):
+        return env
     names = getattr(getattr(env, "_model_names", None), "joint_names", None)
     if names is not None and isinstance(getattr(env, "_utils", None), ModuleType):
         env._utils = _CachedUtils(env._utils, env.model, tuple(names))

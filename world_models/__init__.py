@@ -7,9 +7,9 @@ use: `from world_models.registry import MODELS, make_model`, or `world_models.MO
 from typing import Any
 
 from testbed.registry import SUBCOMMANDS
-from world_models.cli import app
+from world_models.cli import model_check
 
-SUBCOMMANDS["model-check"] = app
+SUBCOMMANDS["model-check"] = model_check
 
 
 def __getattr__(name: str) -> Any:

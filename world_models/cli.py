@@ -1,7 +1,7 @@
 """`testbed model-check`: fit a world model on random-action data and report its open-loop errors.
 
-A typer app whose callback is the command, mounted by testbed/cli.py from SUBCOMMANDS, so
-`testbed model-check --task T --model M` needs no change to the CLI. Heavy imports stay inside.
+A command function mounted by testbed/cli.py from SUBCOMMANDS, so `testbed model-check --task T --model M
+[field=value ...]` needs no change to the CLI. Heavy imports stay inside.
 """
 
 from __future__ import annotations
@@ -13,11 +13,9 @@ import typer
 
 from testbed.errors import UserError
 
-app = typer.Typer(add_completion=False, rich_markup_mode=None, subcommand_metavar="")
 
-
-@app.callback(invoke_without_command=True)
 def model_check(
+    ctx: typer.Context,
     task: str = typer.Option(..., help="task name, see `testbed tasks`"),
     model: str = typer.Option("ensemble", help="world model: mlp, ensemble, gp, mujoco"),
     episodes: int = typer.Option(20, help="random-action episodes to fit on"),
@@ -25,9 +23,11 @@ def model_check(
     horizon: int = typer.Option(10, help="longest open-loop horizon K"),
     out: Path | None = typer.Option(None, help="folder for kstep.csv and kstep.png (default model_checks/...)"),
     seed: int = typer.Option(0, help="seed of the data and the model"),
-    settings: list[str] = typer.Option([], "--set", help="model setting field=value (repeatable)"),
+    settings: list[str] = typer.Option([], "--set", help="model setting field=value (repeatable; or give "
+                                       "field=value alone, as train does)"),
 ) -> None:
-    """Fit a world model on random-action episodes of a task; print and save its k-step errors."""
+    """Fit a world model on random-action episodes of a task; print and save its k-step errors. Extra
+    `field=value` arguments are model settings."""
     from rich.console import Console
     from rich.table import Table
 
@@ -48,7 +48,8 @@ def model_check(
     out = out or Path("model_checks") / f"{t.name.replace(':', '_')}__{model}__{seed}"
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise UserError(f"--out {out} already exists and is not empty; choose another folder")
-    cfg = build(spec.config_cls, split_overrides(settings, {"model": spec.config_cls})["model"], model)
+    pairs = [*settings, *ctx.args]
+    cfg = build(spec.config_cls, split_overrides(pairs, {"model": spec.config_cls})["model"], model)
     console = Console()
     m = spec.make(t, cfg, seed)
     states = bool(getattr(m, "uses_state", False))

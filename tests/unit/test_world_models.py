@@ -2,6 +2,7 @@
 the planning cost prefers progress, and bad input gets clear errors."""
 
 import dataclasses
+from types import SimpleNamespace
 
 import mujoco
 import numpy as np
@@ -471,14 +472,14 @@ def test_bad_config_choices_and_shapes_are_refused():
 def test_model_check_cli_writes_the_table_and_refuses_bad_input(tmp_path):
     out = tmp_path / "check"
     r = cli("model-check", "--task", "FetchReach", "--model", "mlp", "--episodes", "4", "--test-episodes", "1",
-            "--horizon", "3", "--out", str(out), "--set", "max_epochs=20")
+            "--horizon", "3", "--out", str(out), "max_epochs=20")  # field=value as train takes it (or --set)
     assert r.returncode == 0, r.stderr
     assert "obs MSE" in r.stdout and (out / "kstep.png").stat().st_size > 0
     rows = (out / "kstep.csv").read_text().splitlines()
     assert rows[0] == "horizon,obs_mse,goal_err" and len(rows) == 4
     # the refusals, in-process (each is a UserError, which the CLI prints as one line with exit code 2)
-    base = dict(task="FetchReach", model="mlp", episodes=2, test_episodes=1, horizon=3, out=tmp_path / "new", seed=0,
-                settings=[])
+    base = dict(ctx=SimpleNamespace(args=[]), task="FetchReach", model="mlp", episodes=2, test_episodes=1, horizon=3,
+                out=tmp_path / "new", seed=0, settings=[])
     for change, message in [({"model": "pets"}, "unknown model 'pets'; valid models: mlp, ensemble, gp, mujoco"),
                             ({"settings": ["hidden=0"]}, "bad mlp setting: hidden must be >= 1"),
                             ({"settings": ["depth=3"]}, "unknown setting 'depth'"),
