@@ -195,7 +195,7 @@ def evaluate_cmd(
     """Evaluate a run's checkpoint with the deterministic policy."""
     from testbed import runs
     from testbed.collect import Collector
-    from testbed.loop import evaluate, from_run_dir, load_agent, make_agent
+    from testbed.loop import from_run_dir, load_agent, make_agent, score_episodes
 
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
@@ -209,14 +209,17 @@ def evaluate_cmd(
     load_agent(run, agent, state, f"eval {run_dir}")  # a checkpoint of another task, agent or seed: one line
     with Collector(run.task, min(episodes, run.train_cfg.n_envs), run.train_cfg.n_workers, seed=run.seed + 10_000,
                    record_states=run.spec.needs_states) as c:
-        success, ret = evaluate(agent, c, episodes)
-    console.print(f"{run.task.name} {run.spec.name}: test success {success:.2f}, return {ret:.2f} "
-                  f"over {episodes} episodes")
+        successes, returns, batches = score_episodes(agent, c, episodes)
+    console.print(f"{run.task.name} {run.spec.name}: test success {sum(successes) / episodes:.2f}, return "
+                  f"{sum(returns) / episodes:.2f} over {episodes} episodes")
     if video is not None:
-        from testbed.video import record
+        from testbed.video import replay, scored, write_clip
 
-        n = record(agent, run.task, video)
-        console.print(f"wrote {video} ({n} frames)")
+        shown = scored(batches)
+        frames, _ = replay(run.task, shown)
+        write_clip(frames, video)
+        about = ", ".join(f"reset seed {int(ep.seeds[i])} (success {ep.success[i, -1]:.0f})" for ep, i in shown)
+        console.print(f"wrote {video} ({len(frames)} frames): the first {len(shown)} episodes scored above, {about}")
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})

@@ -46,12 +46,16 @@ class TrainConfig:
     """fraction of training episodes that start with the object held in the closed gripper (PickAndPlace
     only; the HER paper's aid for lifting, testbed/grasp.py); test episodes always start from plain resets"""
     tensorboard: bool = False
-    """also write every metrics.csv column as TensorBoard scalars (x: env steps) into run_dir/tb
-    (pip install -e ".[tensorboard]"); `tensorboard --logdir runs/` then shows runs side by side"""
+    """also write every metrics.csv column as TensorBoard scalars (x: env steps) into run_dir/tb, grouped
+    test/, train/, loss/, time/, with the resolved config as hparams (pip install -e ".[tensorboard]");
+    `tensorboard --logdir runs/` then shows runs side by side"""
+    video_every: int = 0
+    """every this many tests, a clip of the first two test episodes scored there (replayed from their reset
+    seeds and actions) into run_dir/videos/ (and TensorBoard when on); 0: none. Needs MUJOCO_GL=egl or osmesa"""
 
     def __post_init__(self) -> None:
-        if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0:
-            raise ValueError("n_envs and n_test must be >= 1, n_workers and torch_threads >= 0")
+        if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0 or self.video_every < 0:
+            raise ValueError("n_envs and n_test must be >= 1, n_workers, torch_threads and video_every >= 0")
         require_at_most(self, n_envs=1024, n_workers=64, n_test=100_000, torch_threads=256)
         if not 0.0 <= self.grasp_starts <= 1.0:
             raise ValueError(f"grasp_starts is a fraction of training episodes in [0, 1], got {self.grasp_starts}")
@@ -95,12 +99,20 @@ def place(agent: Any, run: Run) -> Any:
 
 def evaluate(agent: Any, collector: Collector, n_episodes: int) -> tuple[float, float]:
     """(success rate at the final step, mean return) of the deterministic policy over n_episodes."""
-    success, returns = [], []
+    success, returns, _ = score_episodes(agent, collector, n_episodes)
+    return float(np.mean(success)), float(np.mean(returns))
+
+
+def score_episodes(agent: Any, collector: Collector, n_episodes: int) -> tuple[list[float], list[float], list[Any]]:
+    """The success at the final step and the return of each of n_episodes deterministic test episodes, and
+    the collector's Episodes batches they came from (their reset seeds and actions replay them exactly)."""
+    success, returns, batches = [], [], []
     while len(success) < n_episodes:
         ep = collector.rollout(lambda o: agent.act(o, explore=False), stream="test")
         success.extend(ep.success[:, -1].tolist())
         returns.extend(ep.rewards.sum(1).tolist())
-    return float(np.mean(success[:n_episodes])), float(np.mean(returns[:n_episodes]))
+        batches.append(ep)
+    return success[:n_episodes], returns[:n_episodes], batches
 
 
 @dataclass
@@ -323,7 +335,8 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
         last = run.budget.reached(stats.epoch, stats.env_steps)
         tested = last or run.budget.due(stats.env_steps, last_tested)
         if tested:
-            test_success, test_return = evaluate(agent, collector, run.train_cfg.n_test)
+            successes, returns, batches = score_episodes(agent, collector, run.train_cfg.n_test)
+            test_success, test_return = float(np.mean(successes)), float(np.mean(returns))
             wall = wall_before + time.perf_counter() - start
             cpu = cpu_before + time.process_time() - cpu_start
             rows.append({
@@ -343,18 +356,52 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
         if not tested:  # the epoch's checkpoint is written; its row comes with the next test
             continue
         runs.write_metrics(run.run_dir, rows)
+        if test_success >= max(r["test_success_rate"] for r in rows):  # the best test so far (latest of ties)
+            save_policy(run.run_dir / "best.pt", run.config(), agent_state)
+        clip = None
+        if run.train_cfg.video_every and len(rows) % run.train_cfg.video_every == 0:
+            from testbed.video import write_test_clip
+
+            clip = write_test_clip(run.task, batches, run.run_dir / "videos", stats.env_steps)
         if board is not None:
-            for key, value in rows[-1].items():
-                if key not in ("epoch", "env_steps") and isinstance(value, int | float):
-                    board.add_scalar(key, value, global_step=stats.env_steps)
-            board.flush()
+            log_scalars(board, rows[-1], stats.env_steps, clip)
         if on_epoch is not None:
             on_epoch(rows[-1])
         if run.budget.met(test_success):
             break
     if board is not None:
+        log_hparams(board, run, rows)
         board.close()
     return rows
+
+
+def tag(column: str) -> str:
+    """A metrics.csv column's TensorBoard tag: test/..., train/..., time/..., loss/... (the agent's own)."""
+    for prefix in ("test", "train"):
+        if column.startswith(prefix + "_"):
+            return f"{prefix}/{column.removeprefix(prefix + '_')}"
+    return f"time/{column}" if column in ("wall_s", "cpu_s") else f"loss/{column}"
+
+
+def log_scalars(board: Any, row: dict[str, Any], env_steps: int, clip: Any = None) -> None:
+    """One test's row as grouped scalars at env_steps, and its clip (frames (T, H, W, 3) uint8) if any."""
+    for key, value in row.items():
+        if key not in ("epoch", "env_steps") and isinstance(value, int | float):
+            board.add_scalar(tag(key), value, global_step=env_steps)
+    if clip is not None:
+        from testbed.video import gif_summary
+
+        board._get_file_writer().add_summary(gif_summary("test/episodes", clip), env_steps)
+    board.flush()
+
+
+def log_hparams(board: Any, run: Run, rows: list[dict[str, Any]]) -> None:
+    """The resolved config as TensorBoard hparams, beside the run's final test success."""
+    cfg = {**to_dict(run.train_cfg), **to_dict(run.agent_cfg), "agent": run.spec.name, "task": run.task.name,
+           "seed": run.seed, "settings": run.settings}
+    hparams = {k: v for k, v in cfg.items() if isinstance(v, int | float | str | bool)}
+    final = float(np.mean([r["test_success_rate"] for r in rows[-3:]])) if rows else 0.0
+    board.add_hparams(hparams, {"hparams/final_success": final}, run_name=".")
 
 
 def scalars_writer(run: Run, rows: list[dict[str, Any]]) -> Any:
