@@ -122,6 +122,7 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
                 terminations=[False] * t, truncations=[False] * (t - 1) + [True], infos=infos,
             ))
             successes.append(float(batch.success[b, -1]))
+    check_room(sum(b.nbytes for batch in episodes for b in batch if isinstance(b, np.ndarray)))
     with staging_store() as staging:  # written aside, moved into place whole: a kill leaves no half dataset
         with warnings.catch_warnings():  # minari asks for an e-mail address and a code permalink
             warnings.simplefilter("ignore", UserWarning)
@@ -138,6 +139,18 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
         del dataset
         publish(staging, dataset_id)
     return minari.load_dataset(dataset_id)
+
+
+def check_room(nbytes: int) -> None:
+    """UserError before writing if the store's disk lacks room for a dataset of about nbytes of arrays (the
+    HDF5 file holds the observations as float64: 1.3x the arrays on FetchReach; 1.5x here, plus a megabyte).
+    A full disk inside h5py's write crashes the process, so it is found here instead."""
+    root = Path(datasets_path())
+    probe = root if root.exists() else next((p for p in root.parents if p.exists()), Path("/"))
+    need, free = 3 * nbytes // 2 + (1 << 20), shutil.disk_usage(probe).free
+    if need > free:
+        raise UserError(f"the dataset store {root} has {free / 2**20:.1f} MB free, the dataset needs about "
+                        f"{need / 2**20:.1f} MB; free some space or set MINARI_DATASETS_PATH elsewhere")
 
 
 STAGING = ".testbed-staging-"

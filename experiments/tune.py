@@ -21,7 +21,6 @@ import csv
 import fcntl
 import json
 import multiprocessing as mp
-import os
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 from experiments.space import Dist
 from experiments.stats import SUSTAIN, final_success, steps_to
 from testbed.errors import UserError
+from testbed.runs import atomic
 
 STATE = "tune.json"
 ASK_LOCK = ".ask.lock"
@@ -241,9 +241,8 @@ def prepare(study: Study, out: Path) -> None:
     s = optuna.create_study(study_name=study_name(out), storage=storage_url(study, out), direction=study.direction,
                             load_if_exists=True)
     if not state.exists():
-        tmp = state.with_suffix(".tmp")
-        tmp.write_text(json.dumps(study.same_as(), indent=2))
-        os.replace(tmp, state)
+        with atomic(state) as tmp:
+            tmp.write_text(json.dumps(study.same_as(), indent=2))
     for t in s.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):  # a killed driver's trials
         s.tell(t.number, state=TrialState.FAIL)
         s.enqueue_trial(t.params, user_attrs={"repeats": t.number})
@@ -295,8 +294,7 @@ def write_results(study: Study, out: Path, s: Any) -> None:
     names = [d.name for d in study.space]
     trials = s.get_trials(deepcopy=False)
     repeated = {t.user_attrs["repeats"]: t.number for t in trials if "repeats" in t.user_attrs}
-    tmp = out / "trials.csv.tmp"
-    with open(tmp, "w", newline="") as f:
+    with atomic(out / "trials.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["trial", "state", "score", *names, "note"])
         for t in trials:
@@ -304,7 +302,6 @@ def write_results(study: Study, out: Path, s: Any) -> None:
                                                  if t.number in repeated else "")
             w.writerow([t.number, t.state.name.lower(), "" if t.value is None else t.value,
                         *(t.params.get(n, "") for n in names), note])
-    os.replace(tmp, out / "trials.csv")
     complete = s.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     if complete:
         best = s.best_trial
@@ -333,9 +330,8 @@ def write_best(study: Study, out: Path, number: int, value: float, params: dict[
         f'[{study.name}."{study.task}"]',
         *(f"{k} = {_toml(v)}" for k, v in baked.items() if k not in WHERE),
     ]
-    tmp = out / "best.toml.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, out / "best.toml")
+    with atomic(out / "best.toml") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
 
 
 def _toml(value: Any) -> str:

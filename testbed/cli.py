@@ -9,6 +9,17 @@ import sys
 import time
 from pathlib import Path
 
+
+def _stop_now(signum: int, frame: object) -> None:
+    """Ctrl-C or SIGTERM before main() runs: nothing is written yet, so stop at once (exit 130)."""
+    os.write(2, b"interrupted\n")
+    os._exit(130)
+
+
+# first, before the imports: a signal in the quarter second they take ends the command as one later would
+signal.signal(signal.SIGTERM, _stop_now)
+if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where the shell ignores it (nohup &)
+    signal.signal(signal.SIGINT, _stop_now)
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typer  # noqa: E402
@@ -303,14 +314,16 @@ def _terminate(signum: int, frame: object) -> None:
 
 def main() -> None:
     """Entry point: run the app, turning a UserError into one line on stderr and exit code 2."""
-    signal.signal(signal.SIGTERM, _terminate)
-    load_plugins()
+    load_plugins()  # still under _stop_now: nothing is written before the command runs
     for name, sub in SUBCOMMANDS.items():
         if isinstance(sub, typer.Typer):
             app.add_typer(sub, name=name)
         else:  # one command, which may take extra field=value arguments
             app.command(name=name, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(sub)
     try:
+        signal.signal(signal.SIGTERM, _terminate)  # from here a signal unwinds the command (its hint, exit 130)
+        if signal.getsignal(signal.SIGINT) is _stop_now:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         rc = app(standalone_mode=False)  # returns the code of a typer.Exit; typer turns Ctrl-C into 130
         if rc == INTERRUPTED:
             print(interrupt_hint(sys.argv[1:]), file=sys.stderr)

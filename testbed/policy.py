@@ -12,7 +12,6 @@ from demos are rebuilt from their config, so their dataset must be in the local 
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,9 +39,7 @@ def policy_state(run_config: dict[str, Any], agent_state: dict[str, Any]) -> dic
 
 def save_policy(path: Path, run_config: dict[str, Any], agent_state: dict[str, Any]) -> None:
     """The policy file at `path`, written atomically."""
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    torch.save(runs.to_storage(policy_state(run_config, agent_state)), tmp)
-    os.replace(tmp, path)
+    runs.save_torch(runs.to_storage(policy_state(run_config, agent_state)), path)
 
 
 @dataclass
@@ -95,9 +92,7 @@ def export(run_dir: Path, out: Path) -> Path:
     if not out.parent.is_dir():
         raise UserError(f"--out {out}: folder {out.parent} does not exist")
     state = _read(run_dir / "policy.pt") if (run_dir / "policy.pt").exists() else _from_checkpoint(run_dir)
-    tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
-    torch.save(runs.to_storage(state), tmp)
-    os.replace(tmp, out)
+    runs.save_torch(runs.to_storage(state), out)
     return out
 
 

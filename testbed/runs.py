@@ -69,13 +69,47 @@ def hold(run_dir: Path, what: str = "run folder") -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+@contextlib.contextmanager
+def atomic(path: Path) -> Iterator[Path]:
+    """A temporary file beside `path` for the block to write; when the block ends it is synced to disk and
+    replaces `path` in one step. On any failure (a full disk, a kill) it is removed and `path` keeps what
+    it held. A write the system refuses is a UserError naming the file (torch.save reports a full disk as a
+    RuntimeError: save_torch turns it into an OSError)."""
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: two writers never share one
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except OSError as e:
+        kept = "it keeps what it held" if path.exists() else "nothing was written"
+        raise UserError(f"cannot write {path}: {e.strerror or e}; {kept}") from None
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_torch(obj: Any, path: Path) -> None:
+    """torch.save(obj) to path, atomically. torch reports a failed write (a full disk) as a RuntimeError
+    ("iostream error", "unexpected pos"); serialising a dict of tensors fails no other way, so it is an
+    OSError here, and a UserError naming the file from atomic()."""
+    with atomic(path) as tmp:
+        try:
+            torch.save(obj, tmp)
+        except RuntimeError as e:
+            import errno
+            import shutil
+
+            full = shutil.disk_usage(tmp.parent).free < 1 << 20
+            raise OSError(errno.ENOSPC if full else errno.EIO, "No space left on device" if full else
+                          f"the write failed ({str(e).splitlines()[0][:80]})") from None
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    with atomic(path) as tmp:
+        tmp.write_bytes(data)
 
 
 def provenance() -> dict[str, Any]:
@@ -186,11 +220,7 @@ def _arrays(obj: Any) -> Any:
 
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> None:
     """state -> run_dir/checkpoint.pt, atomically (a kill mid-write leaves the previous checkpoint)."""
-    tmp = run_dir / f"checkpoint.pt.{os.getpid()}.tmp"
-    torch.save(_tensors(state), tmp)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, run_dir / "checkpoint.pt")
+    save_torch(_tensors(state), run_dir / "checkpoint.pt")
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

@@ -15,6 +15,7 @@ import numpy as np
 
 from testbed.collect import clear_warm_start
 from testbed.errors import UserError
+from testbed.runs import atomic
 from testbed.tasks import Task
 from testbed.types import Episodes
 
@@ -74,17 +75,13 @@ def replay(task: Task, episodes: list[tuple[Episodes, int]]) -> tuple[np.ndarray
 
 def write_clip(frames: np.ndarray, path: Path) -> None:
     """frames (N, H, W, 3) uint8 to path (.gif or .mp4), written whole or not at all."""
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    try:
+    with atomic(path) as tmp:
         if path.suffix.lower() == ".gif":
             tmp.write_bytes(gif_bytes(frames))
         else:
             import imageio.v2 as imageio
 
-            imageio.mimwrite(tmp, list(frames), fps=25)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+            imageio.mimwrite(tmp, list(frames), fps=25, format="mp4")
 
 
 def gif_bytes(frames: np.ndarray) -> bytes:
@@ -106,7 +103,8 @@ def write_test_clip(task: Task, batches: list[Episodes], folder: Path, env_steps
     write_clip(frames, path)
     about = {"env_steps": env_steps, "reset_seeds": [int(ep.seeds[i]) for ep, i in chosen],
              "success": [float(ep.success[i, -1]) for ep, i in chosen], "replayed_success": replayed}
-    path.with_suffix(".json").write_text(json.dumps(about) + "\n")
+    with atomic(path.with_suffix(".json")) as tmp:
+        tmp.write_text(json.dumps(about) + "\n")
     return frames
 
 

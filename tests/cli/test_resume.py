@@ -54,7 +54,39 @@ def test_tensorboard_scalars_equal_metrics_csv_and_survive_a_resume(tmp_path):
     board.Reload()
     with open(out / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    for key in ("test_success_rate", "critic_loss", "wall_s"):
-        events = board.Scalars(key)
+    for key, tag in (("test_success_rate", "test/success_rate"), ("critic_loss", "loss/critic_loss"),
+                     ("wall_s", "time/wall_s")):
+        events = board.Scalars(tag)
         assert [e.step for e in events] == [int(float(r["env_steps"])) for r in rows]
         np.testing.assert_allclose([e.value for e in events], [float(r[key]) for r in rows], rtol=1e-6)
+
+
+def test_sigterm_at_any_point_of_start_up_is_exit_130_and_leaves_a_resumable_folder(tmp_path):
+    """SIGTERM from the first imports to the first checkpoint (issue 29: once in 15 tries one was lost): exit
+    130 every time, and whatever folder is left either holds no run or resumes to the end."""
+    import subprocess
+    import sys
+
+    from tests.helpers import REPO
+
+    codes = []  # the budget (100 epochs) outlasts every delay: no run ends before its signal
+    for i, delay in enumerate((0.08, 0.15, 0.25, 0.4, 0.6, 0.9, 1.3, 1.8, 2.5, "config", "checkpoint")):
+        out = tmp_path / f"r{i}"
+        proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "train", "--task", "FetchReach", "--agent",
+                                 "ddpg_her", "--epochs", "100", "--out", str(out), "n_cycles=1", "n_batches=2",
+                                 "n_test=1"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        if isinstance(delay, float):
+            time.sleep(delay)
+        else:
+            marker = out / ("config.json" if delay == "config" else "checkpoint.pt")
+            while not marker.exists() and proc.poll() is None:
+                time.sleep(0.002)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        codes.append((delay, proc.returncode, err.strip().splitlines()[-1:]))
+        assert "Traceback" not in err, err
+        assert not [p for p in out.rglob("*.tmp")] if out.exists() else True
+    assert [c for c in codes if c[1] != 130] == [], codes
+    for i in (9, 10):  # killed after config.json, and after the first checkpoint: both go on to the end
+        res = cli("train", "--resume", str(tmp_path / f"r{i}"), "--epochs", "2")
+        assert res.returncode == 0 and _epochs(tmp_path / f"r{i}") == [1, 2], res.stderr
