@@ -122,7 +122,8 @@ def check(clean: bool = typer.Option(False, "--clean", help="delete the leftover
         else:
             bad += 1
             console.print(f"leftover: {left} (a killed `demos collect`; `testbed demos check --clean` deletes it)")
-    for dataset_id in ds.unlisted():
+    unlisted = ds.unlisted()
+    for dataset_id in unlisted:
         bad += 1
         console.print(f"unreadable: {dataset_id} (its data/metadata.json is empty, cut short or missing, so Minari "
                       f"does not list it); `rm -r {Path(ds.datasets_path()) / dataset_id}` removes it")
@@ -130,14 +131,15 @@ def check(clean: bool = typer.Option(False, "--clean", help="delete the leftover
     for dataset_id in ids:
         try:
             data = ds.load(dataset_id)
-            ds.check_digests(data, list(data.iterate_episodes()))
+            ds.check_digests(data, ds.read_episodes(data))
         except UserError as e:
             bad += 1
             console.print(f"{e}; `minari delete {dataset_id}` removes it")
         else:
             sums = "checksums match" if data.storage.metadata.get("testbed_sha256") else "no checksums to check"
             console.print(f"ok: {dataset_id} ({data.total_episodes} episodes, {sums})")
-    console.print(f"{len(ids)} datasets in {ds.datasets_path()}, {bad} problem{'s' * (bad != 1)}")
+    n = len(ids) + len(unlisted)
+    console.print(f"{n} dataset{'s' * (n != 1)} in {ds.datasets_path()}, {bad} problem{'s' * (bad != 1)}")
     if bad:
         raise typer.Exit(1)
 
@@ -150,7 +152,7 @@ def _fmt(x: Any) -> str:
 def show(dataset_id: str = typer.Argument(..., help="dataset id")) -> None:
     """Episodes, steps, success rate and mean return of a dataset."""
     data = ds.load(dataset_id)
-    eps = list(data.iterate_episodes())
+    eps = ds.read_episodes(data)
     returns = [float(np.sum(e.rewards)) for e in eps]
     success = [float(np.asarray((e.infos or {}).get("is_success", [0.0]))[-1]) for e in eps]
     spec = data.spec.env_spec
@@ -166,7 +168,9 @@ def verify(dataset_id: str = typer.Argument(..., help="dataset id")) -> None:
     task = next((t for t in TASKS.values() if spec and t.env_id == spec.id), None)
     if task is None:
         raise UserError(f"dataset {dataset_id!r} is for {spec.id if spec else 'an unknown env'}, not a testbed task")
-    good, total = ds.verify(data, task)
-    console.print(f"{dataset_id}: {good}/{total} episodes replay exactly")
+    good, total, failing = ds.verify(data, task)
+    shown = ", ".join(map(str, failing[:10])) + (", ..." if len(failing) > 10 else "")
+    console.print(f"{dataset_id}: {good}/{total} episodes replay exactly"
+                  + (f"; not: episode {shown}" if failing else ""))
     if good != total:
         raise typer.Exit(1)

@@ -260,12 +260,27 @@ def check_digests(dataset: Any, episodes: list[Any]) -> None:
                         "written with it; collect it again (`testbed demos collect`)")
 
 
+def read_episodes(dataset: Any) -> list[Any]:
+    """Every episode of a dataset, read whole; an episode group that is missing or cannot be read (a damaged
+    file) is a UserError naming the episode."""
+    try:
+        return list(dataset.iterate_episodes())
+    except Exception:  # h5py's KeyError / OSError of a missing or damaged group: find which one
+        for i in range(dataset.total_episodes):
+            try:
+                list(dataset.iterate_episodes([i]))
+            except Exception as e:
+                raise UserError(f"dataset {dataset.spec.dataset_id!r} is corrupt: episode {i} cannot be read "
+                                f"({type(e).__name__}); collect it again (`testbed demos collect`)") from None
+        raise UserError(f"dataset {dataset.spec.dataset_id!r} cannot be read; collect it again") from None
+
+
 def to_episodes(dataset: Any, task: Task) -> Episodes:
     """Every episode of a Minari dataset for `task` as one Episodes batch (shapes and checksums checked)."""
     spec = dataset.spec.env_spec
     if spec is not None and spec.id != task.env_id:
         raise UserError(f"dataset {dataset.spec.dataset_id!r} is for {spec.id}, not {task.env_id} ({task.name})")
-    eps = list(dataset.iterate_episodes())
+    eps = read_episodes(dataset)
     check_digests(dataset, eps)
     meta = list(dataset.storage.get_episode_metadata(range(dataset.total_episodes)))
     obs, ach, des, act, rew, suc, seeds, states = [], [], [], [], [], [], [], []
@@ -295,8 +310,9 @@ def to_episodes(dataset: Any, task: Task) -> Episodes:
                     np.array(states, np.float64) if full and states else None)
 
 
-def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int]:
-    """Replay every episode from its reset seed with its actions; (episodes matching, episodes).
+def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int, list[int]]:
+    """Replay every episode from its reset seed with its actions; (episodes matching, episodes, the indices
+    of those that do not).
 
     The replayer's recipe, which the README gives: one env for all episodes, `reset(seed=episode seed)`,
     the solver's warm start cleared (testbed.collect.clear_warm_start, as the recorder did), then the
@@ -304,11 +320,12 @@ def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int]:
     recorded first state. Observations are stored in float32, so they are compared to a relative
     tolerance `tol`; recorded states are float64 and must match to 1e-9.
     """
-    check_digests(dataset, list(dataset.iterate_episodes()))
+    eps = read_episodes(dataset)
+    check_digests(dataset, eps)
     env = task.make_env().unwrapped
-    good = 0
+    good, failing = 0, []
     seeds = dataset.storage.get_episode_metadata(range(dataset.total_episodes))
-    for ep, meta in zip(dataset.iterate_episodes(), seeds):
+    for i, (ep, meta) in enumerate(zip(eps, seeds)):
         obs, _ = env.reset(seed=int(meta["seed"]))
         clear_warm_start(env)
         ok = np.allclose(obs["observation"], ep.observations["observation"][0], rtol=tol, atol=tol)
@@ -326,4 +343,5 @@ def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int]:
                 mujoco.mj_getState(env.model, env.data, state, STATE_SPEC)
                 ok = ok and np.allclose(state, states[t + 1], rtol=0, atol=1e-9)
         good += bool(ok)
-    return good, dataset.total_episodes
+        failing += [] if ok else [i]
+    return good, dataset.total_episodes, failing

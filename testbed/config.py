@@ -46,7 +46,8 @@ def build(cls: type, values: dict[str, Any], what: str) -> Any:
             raise UserError(f"bad {what} setting: {name} must be > 0, got {value}")
         if kind is not None and kind in (int, float, bool, str) and not isinstance(value, kind) and \
                 not (kind is float and isinstance(value, int) and not isinstance(value, bool)):
-            raise UserError(f"bad {what} setting: {name} must be a {kind.__name__}, got {value!r}")
+            article = "an" if kind is int else "a"
+            raise UserError(f"bad {what} setting: {name} must be {article} {kind.__name__}, got {value!r}")
     try:
         return cls(**values)
     except (ValueError, TypeError) as e:

@@ -183,18 +183,29 @@ def from_run_dir(run_dir: Path) -> Run:
 
 
 def run_from_config(cfg: dict[str, Any], run_dir: Path) -> Run:
-    """Rebuild the Run a config.json records (read from run_dir, or carried in a policy file)."""
+    """Rebuild the Run a config.json records (read from run_dir, or carried in a policy file); a config of
+    any wrong shape (a list, a seed "abc" or -5, settings that are not a table) is a UserError naming it."""
     if not isinstance(cfg, dict):
         raise UserError(f"{run_dir}: its config is not a table of task, agent, seed, ...")
+    where = f"{run_dir}/config.json"
     try:
+        for key, kind, what in (("task", str, "a task name"), ("agent", str, "an agent name"),
+                                ("seed", int, "a seed in [0, 2**32)"), ("train", dict, "a table of run settings"),
+                                ("agent_config", dict, "a table of agent settings")):
+            value = cfg[key]
+            if not isinstance(value, kind) or isinstance(value, bool) or (key == "seed" and not 0 <= value < 2**32):
+                raise UserError(f"{where}: {key} must be {what}, got {value!r}; it was not written by this testbed")
+        if not isinstance(cfg.get("init_from"), str | None) or not isinstance(cfg.get("settings", ""), str) or \
+                not all(isinstance(o, str) for o in cfg.get("settings_applied", ())):
+            raise UserError(f"{where}: init_from, settings or settings_applied is of the wrong kind")
         spec = get_agent(cfg["agent"])
         budget = recorded_budget(cfg["budget"], run_dir)
-        return Run(get_task(cfg["task"]), spec, int(cfg["seed"]), build(TrainConfig, cfg["train"], "train"),
+        return Run(get_task(cfg["task"]), spec, cfg["seed"], build(TrainConfig, cfg["train"], "train"),
                    build(spec.config_cls, cfg["agent_config"], cfg["agent"]),
                    budget, run_dir, cfg.get("init_from"),
                    cfg.get("settings", settings_mod.NONE), tuple(cfg.get("settings_applied", ())))
     except KeyError as e:
-        raise UserError(f"{run_dir}/config.json lacks {e}; it was not written by this testbed") from None
+        raise UserError(f"{where} lacks {e}; it was not written by this testbed") from None
 
 
 def recorded_budget(recorded: Any, run_dir: Path) -> Budget:

@@ -41,7 +41,7 @@ def test_verify_replays_exactly_and_catches_tampering(store):
     res = cli("demos", "verify", "fetch-pick-and-place/scripted-v0")
     assert res.returncode == 0 and "6/6 episodes replay exactly" in res.stdout, res.stdout + res.stderr
     data = minari.load_dataset("fetch-pick-and-place/scripted-v0")
-    good, total = ds.verify(data, get_task("FetchPickAndPlace"))
+    good, total, failing = ds.verify(data, get_task("FetchPickAndPlace"))
     assert good == total == 6
     # a dataset claiming another reset seed does not replay (written by another process: this one
     # holds minari's read handle)
@@ -50,7 +50,7 @@ def test_verify_replays_exactly_and_catches_tampering(store):
     env = {**os.environ, "HDF5_USE_FILE_LOCKING": "FALSE"}
     assert subprocess.run([sys.executable, "-c", code], env=env).returncode == 0
     res = cli("demos", "verify", "fetch-pick-and-place/scripted-v0")
-    assert res.returncode == 1 and "5/6 episodes replay exactly" in res.stdout, res.stdout + res.stderr
+    assert res.returncode == 1 and "5/6 episodes replay exactly; not: episode 0" in res.stdout, res.stdout + res.stderr
 
 
 def test_bad_dataset_input(store):
@@ -82,7 +82,17 @@ def test_a_dataset_with_an_empty_metadata_file_is_named_by_check(tmp_path, monke
     next((tmp_path / "store").rglob("metadata.json")).write_bytes(b"")
     res = cli("demos", "check")
     assert res.returncode == 1 and "unreadable: fetch-reach/empty-v0" in res.stdout, res.stdout + res.stderr
-    assert "0 datasets" in res.stdout and "1 problem" in res.stdout
+    assert "1 dataset in" in res.stdout and "1 problem" in res.stdout
+    for name in ("holed-v0", "whole-v0"):  # a deleted episode group is named; check goes on to the next dataset
+        assert cli("demos", "collect", "--task", "FetchReach", "--episodes", "3", "--id", f"fetch-reach/{name}"
+                   ).returncode == 0
+    code = (f"import h5py; f = h5py.File({str(next((tmp_path / 'store').glob('fetch-reach/holed-v0/data/*.hdf5')))!r}"
+            ", 'a'); del f['episode_1']; f.close()")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+    res = cli("demos", "check")
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    assert "'fetch-reach/holed-v0' is corrupt: episode 1 cannot be read" in res.stdout, res.stdout
+    assert "ok: fetch-reach/whole-v0 (3 episodes" in res.stdout and "3 datasets" in res.stdout, res.stdout
 
 
 def test_the_plain_minari_recipe_replays_every_push_demo(tmp_path, monkeypatch):

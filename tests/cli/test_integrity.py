@@ -255,7 +255,7 @@ def test_model_check_seed_and_hand_edited_config_types(tmp_path):
     config = json.loads((out / "config.json").read_text())
     config["agent_config"]["batch_size"] = "many"
     (out / "config.json").write_text(json.dumps(config))
-    _assert_clean_error(cli("train", "--resume", str(out), "--epochs", "2"), "batch_size must be a int")
+    _assert_clean_error(cli("train", "--resume", str(out), "--epochs", "2"), "batch_size must be an int")
     config["agent_config"]["batch_size"] = 256
     config["budget"]["success"] = "most"
     (out / "config.json").write_text(json.dumps(config))

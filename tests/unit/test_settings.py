@@ -114,3 +114,21 @@ def test_a_set_from_a_file_of_its_own(tmp_path):
         with pytest.raises(UserError, match="settings=") as e:
             settings.pick(None, "FetchPush", choice)
         assert said in str(e.value)
+
+
+@pytest.mark.parametrize("key, value, said", [
+    ("seed", -5, "seed must be a seed in [0, 2**32), got -5"), ("seed", "abc", "seed must be a seed"),
+    ("seed", True, "seed must be a seed"), ("task", 3, "task must be a task name"),
+    ("train", [1], "train must be a table of run settings"), ("agent_config", "x", "agent_config must be a table"),
+    ("settings_applied", [1], "of the wrong kind"), ("init_from", 5, "of the wrong kind"),
+    ("train", {"n_envs": "x"}, "n_envs must be an int"), ("budget", [], "budget must be a table"),
+])
+def test_a_config_json_of_any_wrong_shape_is_named(tmp_path, key, value, said):
+    from testbed.loop import run_from_config
+
+    cfg = resolve("FetchReach", "ddpg_her", 0, [], Budget(epochs=1), tmp_path).config()
+    with pytest.raises(UserError) as e:
+        run_from_config({**cfg, key: value}, tmp_path)
+    assert said in str(e.value)
+    with pytest.raises(UserError, match="is not a table"):
+        run_from_config([cfg], tmp_path)
