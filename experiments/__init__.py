@@ -11,6 +11,7 @@ from experiments.progress import GridProgress
 from experiments.report import write_report
 from experiments.rows import parse_row
 from experiments.tune_cli import tune
+from testbed import runs
 from testbed.errors import UserError
 from testbed.registry import COMMANDS, SUBCOMMANDS
 from testbed.registry import PRESETS as REGISTERED
@@ -81,6 +82,13 @@ def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | 
         if address:
             check_address(address)
     prepare(chosen, report_dir)
+    with runs.hold(report_dir, "report folder"):  # one driver per folder: a second gets one line, not a race
+        run_chosen(chosen, report_dir, jobs, console, backend, address)
+    return report_dir
+
+
+def run_chosen(chosen: Preset, report_dir: Path, jobs: int, console: Any, backend: str, address: str | None) -> None:
+    """Collect the grid's demos, train its cells (locally or through Ray) and write its report."""
     collect_demos(chosen, report_dir)
     todo = cells(chosen)
     where = f"on the Ray cluster at {address}" if address else f"{jobs} at a time"
@@ -98,7 +106,6 @@ def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | 
     write_report(chosen, report_dir)
     console.print(f"wrote {report_dir / 'report.md'}, {report_dir / 'success.png'} (and .svg, .pdf), "
                   f"{report_dir / 'profiles.png'}, {report_dir / 'results.csv'}, {report_dir / 'leaderboard.md'}")
-    return report_dir
 
 
 def report(report_dir: Path, console: Any) -> Path:

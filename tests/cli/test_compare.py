@@ -106,3 +106,21 @@ def test_rows_with_sets_aids_and_pretraining_run_under_one_protocol(tmp_path):
                             "--dry-run"), "has no settings set 'fast'")
     _assert_clean_error(cli("compare", "--tasks", "FetchReach", "--agents", "ddpg_her", "--epochs", "3"),
                         "give --steps N instead of --epochs")
+
+
+def test_a_second_driver_on_one_folder_gets_one_line(tmp_path):
+    import signal
+    import time
+
+    from tests.helpers import popen
+
+    out = tmp_path / "report"
+    first = popen("compare", "--preset", "smoke", "--out", str(out))
+    deadline = time.time() + 120
+    while not (out / "runs").exists() and time.time() < deadline:  # the first driver's cells have started
+        time.sleep(0.2)
+    res = cli("compare", "--preset", "smoke", "--out", str(out))
+    first.send_signal(signal.SIGTERM)
+    _, err = first.communicate(timeout=60)
+    assert res.returncode == 2 and "is being written by another process" in res.stderr, res.stderr
+    assert first.returncode == 130 and "rerun the same `testbed compare`" in err, err
