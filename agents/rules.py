@@ -54,6 +54,9 @@ class DDPG:
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
         if not self.ensembles and cfg.n_critics not in (0, self.n_critics):
             raise UserError(f"n_critics: DDPG has {self.n_critics} critic; ensembles are for td3_her and sac_her")
+        if not self.ensembles and cfg.min_over:
+            raise UserError("min_over: DDPG's target takes its one critic; min_over is for td3_her and sac_her")
+        check_min_over(cfg, n_critics(cfg, self.n_critics))
         actor = DeterministicActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
         return Nets(actor, Critics(inp, act_dim, hidden, n_critics(cfg, self.n_critics), cfg.critic_layernorm))
 
@@ -83,6 +86,13 @@ class DDPG:
 def n_critics(cfg: Any, default: int) -> int:
     """The critics a rule builds: cfg.n_critics, or the rule's own number when that is 0."""
     return cfg.n_critics or default
+
+
+def check_min_over(cfg: Any, n: int) -> None:
+    """min_over above the n critics would silently take all n: refused."""
+    if cfg.min_over > n:
+        raise UserError(f"min_over={cfg.min_over} is more than the {n} critics; give n_critics >= {cfg.min_over} "
+                        "(a REDQ ensemble) or a smaller min_over")
 
 
 def target_min(q: Tensor, cfg: Any) -> Tensor:
@@ -131,6 +141,7 @@ class SAC:
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
         self.target_entropy = -float(act_dim)
         actor = SquashedGaussianActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
+        check_min_over(cfg, n_critics(cfg, 2))
         critics = Critics(inp, act_dim, hidden, n_critics(cfg, 2), cfg.critic_layernorm)
         return Nets(actor, critics, log_alpha=torch.log(torch.tensor(cfg.init_alpha)))
 

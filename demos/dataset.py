@@ -226,6 +226,9 @@ def load(dataset_id: str) -> Any:
         dataset = minari.load_dataset(dataset_id)
         next(iter(dataset.iterate_episodes()))  # the episode data is read lazily: touch it now
         return dataset
+    except StopIteration:
+        raise UserError(f"dataset {dataset_id!r} holds no episodes; collect it again (`testbed demos collect`)"
+                        ) from None
     except Exception as e:  # h5py / json errors of a damaged dataset
         raise UserError(f"dataset {dataset_id!r} is corrupt or unreadable ({type(e).__name__})") from None
 

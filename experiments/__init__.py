@@ -22,11 +22,19 @@ DEMO_EPISODES = 100
 """scripted demos a command-line grid collects per task when one of its agents learns from demos"""
 
 
-def choose_grid(preset: str, grid: Path | None, tasks: str | None, agents: str | None, seeds: str,
+DEFAULT_PRESET = "families"
+
+
+def choose_grid(preset: str | None, grid: Path | None, tasks: str | None, agents: str | None, seeds: str,
                 steps: int | None, epochs: int | None, overrides: list[str]) -> Preset:
-    """The grid the command line names: --grid FILE, --tasks/--agents lists, or a preset; plus overrides."""
+    """The grid the command line names: --grid FILE, --tasks/--agents lists, or a preset (default families);
+    plus overrides. Two of them at once is bad input, not a silent choice."""
     if grid is not None and tasks is not None:
         raise UserError("give either --grid FILE or --tasks/--agents, not both")
+    if preset is not None and (grid is not None or tasks is not None or agents is not None):
+        raise UserError(f"--preset {preset} and {'--grid' if grid is not None else '--tasks/--agents'} name two "
+                        "grids; give one")
+    preset = DEFAULT_PRESET if preset is None else preset
     if grid is not None:
         chosen = load_grid(grid)
     elif tasks is not None or agents is not None:
@@ -61,7 +69,7 @@ def choose_grid(preset: str, grid: Path | None, tasks: str | None, agents: str |
     return chosen
 
 
-def compare(*, preset: str, grid: Path | None, tasks: str | None, agents: str | None, seeds: str,
+def compare(*, preset: str | None, grid: Path | None, tasks: str | None, agents: str | None, seeds: str,
             steps: int | None, epochs: int | None, overrides: list[str], out: Path | None, jobs: int,
             dry_run: bool, console: Any, backend: str = "local", address: str | None = None) -> Path | None:
     """Run the chosen grid into `out` (default reports/<name>) and write its report; --dry-run estimates only."""

@@ -189,6 +189,13 @@ def train(
         done = runs.read_metrics(run.run_dir) if resume else []
     except UserError:
         done = []
+    if done:  # a new budget below what is done would rewrite the run's budget to less than it holds
+        last = done[-1]
+        for label, given, have in (("--steps", steps, int(last["env_steps"])),
+                                   ("--epochs", epochs, int(last["epoch"]))):
+            if given is not None and given < have:
+                raise UserError(f"--resume {resume}: {label} {given} is below the {have:,} this run has done; give "
+                                f"more, or leave {label} out")
     bar = _Progress(run.budget, done)
     with bar.progress:
         rows = run_training(run, resume=resume is not None, on_epoch=bar)
@@ -236,7 +243,7 @@ def evaluate_cmd(
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def compare(
     ctx: typer.Context,
-    preset: str = typer.Option("families", help="grid preset, see `testbed compare --list`"),
+    preset: str | None = typer.Option(None, help="grid preset, see `testbed compare --list` (default: families)"),
     grid: Path | None = typer.Option(None, help="a grid file (TOML: tasks, agents, seeds, steps or epochs, "
                                      "overrides, agent_overrides, demo_episodes, improvement, until) instead "
                                      "of a preset"),

@@ -38,6 +38,10 @@ def build(cls: type, values: dict[str, Any], what: str) -> Any:
     """cls(**values), turning a validation error into a UserError that names `what`. Every float field must
     be finite (a NaN passes every < and > check) and every learning rate (`lr*`) positive."""
     types = field_types(cls)
+    unknown = sorted(set(values) - set(types))
+    if unknown:
+        raise UserError(f"bad {what} setting: unknown field{'s' * (len(unknown) > 1)} {', '.join(unknown)}; valid: "
+                        f"{', '.join(types)}")
     for name, value in values.items():
         kind = typing.get_origin(types.get(name)) or types.get(name)
         if kind is float and isinstance(value, int | float) and not math.isfinite(value):
