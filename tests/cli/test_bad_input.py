@@ -97,3 +97,15 @@ def test_config_records_resolved_settings_and_versions(finished_run):
     assert cfg["versions"]["mujoco"].startswith("3.11")
     header = (finished_run / "metrics.csv").read_text().splitlines()[0]
     assert header.startswith("epoch,env_steps,wall_s,cpu_s,test_success_rate,test_return,train_success_rate")
+
+
+def test_wording_cases_of_the_hostile_review(finished_run, tmp_path):
+    """Issue 29's low-severity cases: each one line and exit 2, nothing written."""
+    _assert_clean_error(cli("train", "--resume", str(finished_run), "--steps", "10"), "is below the")
+    grid = str(tmp_path / "g.toml")
+    _assert_clean_error(cli("compare", "--preset", "smoke", "--grid", grid, "--dry-run"), "name two grids")
+    for agent, setting, said in (("td3_her", "min_over=3", "more than the 2 critics"),
+                                 ("ddpg_her", "min_over=2", "min_over is for td3_her and sac_her")):
+        _assert_clean_error(cli("train", "--task", "FetchReach", "--agent", agent, "--epochs", "1", setting,
+                                "--out", str(tmp_path / agent)), said)
+        assert not (tmp_path / agent).exists()
