@@ -72,6 +72,14 @@ EPOCH_STEPS = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_b
 for _name, _steps in EPOCH_STEPS.items():
     register_agent(replace(AGENTS[_name], epoch_steps=_steps))
 
+MOVABLE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "ppo", "bc", "dapg", "mpc_mlp",
+           "mpc_ensemble", "mpc_value")
+"""agents whose networks (and learned world models) move to a device; mpc_oracle and pilco stay on the CPU"""
+STARTS_FROM_RUN = ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "mpc_value", "ppo")
+"""agents that take --init-from (the off-policy family from a bc run, ppo from a bc or ppo run)"""
+for _name in AGENTS:
+    register_agent(replace(AGENTS[_name], movable=_name in MOVABLE, starts_from_run=_name in STARTS_FROM_RUN))
+
 SETTINGS = Path(__file__).parent / "settings"
 """Tuned settings per agent and task, one TOML file per agent (testbed/settings.py)."""
 for _name, _spec in list(AGENTS.items()):

@@ -57,7 +57,7 @@ success at ~6.5 env steps/s, bench/RESULTS.md, issue 12); one epoch of it makes 
 
 
 def _takes_demos(agent: str) -> bool:
-    return "demos" in {f.name for f in fields(get_agent(agent).config_cls)}
+    return get_agent(agent).takes_demos
 
 
 def _overrides(preset: Preset, jobs: int, task: str, name: str, pretrain: bool = False) -> list[str]:

@@ -76,7 +76,7 @@ def agents(
     values: dict[str, object] = {}
     shipped: set[str] = set()
     if task is not None:
-        needs = ["demos=ID"] if "demos" in {f.name for f in dataclasses.fields(spec.config_cls)} else []
+        needs = ["demos=ID"] if spec.takes_demos else []
         run = resolve(task, settings, 0, [f"settings={use}", *needs], Budget(epochs=1), Path("unused"))
         values = {**to_dict(run.train_cfg), **to_dict(run.agent_cfg)}
         shipped = {o.split("=", 1)[0] for o in run.settings_applied}

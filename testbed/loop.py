@@ -71,10 +71,10 @@ class TrainConfig:
 DEVICES = ("auto", "cpu", "cuda")
 
 
-def movable(agent: Any) -> bool:
-    """Whether an agent can put its networks on another device: a `to_device` method, unless its `movable`
-    says no (an mpc agent on the gp or mujoco model)."""
-    return hasattr(agent, "to_device") and getattr(agent, "movable", True)
+def movable(run: Run, agent: Any) -> bool:
+    """Whether this run's agent can put its networks on another device: its spec says so (an mpc agent on
+    the gp or mujoco model cannot, whatever its spec)."""
+    return run.spec.movable and getattr(agent, "movable", True)
 
 
 def choose_device(requested: str, agent_name: str, can_move: bool, cuda: bool) -> str:
@@ -91,7 +91,7 @@ def choose_device(requested: str, agent_name: str, can_move: bool, cuda: bool) -
 
 def place(agent: Any, run: Run) -> Any:
     """Move the agent to the run's device: one decision, made here (choose_device)."""
-    device = choose_device(run.train_cfg.device, run.spec.name, movable(agent), torch.cuda.is_available())
+    device = choose_device(run.train_cfg.device, run.spec.name, movable(run, agent), torch.cuda.is_available())
     if device != "cpu":
         agent.to_device(device)
     return agent
@@ -277,7 +277,7 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
         raise UserError(f"{', '.join(started)} act on the start policy of --init-from RUN; give one, or drop them")
     if run.init_from is not None and not resume:
         source, state = init_source(Path(run.init_from), run.task)
-        if not hasattr(agent, "init_policy"):
+        if not run.spec.starts_from_run:
             raise UserError(f"agent {run.spec.name!r} cannot start from another run (--init-from)")
         agent.init_policy(source.spec.name, state)
     with runs.hold(run.run_dir):

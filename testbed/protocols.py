@@ -1,4 +1,4 @@
-"""The contracts that world models, planners and model-based agents plug into.
+"""The contracts that agents, world models, planners and model-based agents plug into.
 
 Shapes: B batch (population x particles when planning), H horizon, D observation (or simulator
 state) size, A action size, G goal size. Tensors are float32 torch tensors on the CPU.
@@ -6,9 +6,9 @@ state) size, A action size, G goal size. Tensors are float32 torch tensors on th
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from torch import Tensor
@@ -69,3 +69,32 @@ class Planner(Protocol):
         ...
 
     def reset(self) -> None: ...
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """What the training loop (testbed/loop.py) asks of every learner an AgentSpec makes.
+
+    obs is a batch of goal observations: {"observation": (B, D), "achieved_goal": (B, G), "desired_goal":
+    (B, G)} float32, plus "state" (B, S) float64 where the spec says needs_states. learn() runs epochs on the
+    collector until the budget says stop, yielding one EpochStats per epoch; the loop tests, checkpoints
+    (state_dict) and logs between them. load_state_dict restores what state_dict gave, exactly enough that a
+    resumed run repeats what an uninterrupted one does."""
+
+    def learn(self, collector: Any, budget: Any) -> Iterator[Any]: ...
+    def act(self, obs: dict[str, np.ndarray], *, explore: bool) -> np.ndarray: ...
+    def state_dict(self) -> dict[str, Any]: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+class Movable(Protocol):
+    """An agent whose spec says movable: its networks and updates can run on another device."""
+
+    def to_device(self, device: str) -> None: ...
+
+
+class StartsFromRun(Protocol):
+    """An agent whose spec says starts_from_run: `train --init-from RUN` loads that run's policy into it
+    (source: the run's agent name; state: its checkpoint's agent state)."""
+
+    def init_policy(self, source: str, state: dict[str, Any]) -> None: ...

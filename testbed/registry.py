@@ -6,6 +6,7 @@ named in the `testbed.plugins` entry-point group (pyproject.toml), so imports st
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +36,15 @@ class AgentSpec:
     epoch_steps: Callable[[Task, Any, int], int] | None = None
     """env steps one epoch spends, from the task, the agent's config and the run's n_envs (0: none, as bc);
     None where it is not fixed. A grid's evaluation points must be multiples of it"""
+    movable: bool = False
+    """its agents can put their networks and updates on another device (testbed.protocols.Movable)"""
+    starts_from_run: bool = False
+    """its agents can start from another run's policy, `--init-from` (testbed.protocols.StartsFromRun)"""
+
+    @property
+    def takes_demos(self) -> bool:
+        """It learns from a demonstration dataset: its config has a `demos` field (a Minari id)."""
+        return "demos" in {f.name for f in dataclasses.fields(self.config_cls)}
 
 
 AGENTS: dict[str, AgentSpec] = {}

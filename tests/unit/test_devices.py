@@ -33,9 +33,9 @@ def test_cuda_for_an_agent_that_cannot_move_is_bad_input():
 
 def test_the_simulator_planner_and_pilco_stay_on_the_cpu():
     oracle = resolve("FetchReach", "mpc_oracle", 0, [], Budget(epochs=1), Path("unused"))
-    assert not movable(oracle.spec.make(oracle.task, oracle.agent_cfg, 0))
+    assert not movable(oracle, oracle.spec.make(oracle.task, oracle.agent_cfg, 0))
     pilco = resolve("dmc:cartpole-balance", "pilco", 0, [], Budget(epochs=1), Path("unused"))
-    assert not movable(pilco.spec.make(pilco.task, pilco.agent_cfg, 0))
+    assert not movable(pilco, pilco.spec.make(pilco.task, pilco.agent_cfg, 0))
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def one_torch_thread():
 def _first_epochs(name: str, moved: bool, epochs: int = 1) -> list:
     run = resolve("FetchReach", name, 0, ["device=cpu", *MOVERS[name]], Budget(epochs=epochs), Path("unused"))
     agent = make_agent(run)
-    assert movable(agent)
+    assert movable(run, agent)
     if moved:
         agent.to_device("cpu")  # the path a GPU takes, on the CPU
     with Collector(run.task, 2, 0, seed=0) as c:
@@ -94,3 +94,18 @@ def test_a_moved_agent_learns_as_an_unmoved_one(name, reach_demos, one_torch_thr
         assert a.losses.keys() == b.losses.keys()
         np.testing.assert_allclose([b.losses[k] for k in a.losses], list(a.losses.values()), rtol=1e-5, atol=1e-7)
         assert np.isclose(a.train_success_rate, b.train_success_rate, equal_nan=True)
+
+
+@pytest.mark.parametrize("name", sorted(set(MOVERS) | {"mpc_oracle", "td3_her", "ddpg"}))
+def test_the_spec_declares_what_the_agent_can_do(name, reach_demos):
+    """The Agent contract (testbed/protocols.py): every agent acts, learns and saves; the capabilities its
+    spec declares (movable, starts_from_run) are the methods it has, so the loop asks the spec, not hasattr."""
+    from testbed.protocols import Agent
+
+    overrides = [o for o in MOVERS.get(name, []) if o.startswith("demos=")]
+    run = resolve("FetchReach", name, 0, overrides, Budget(epochs=1), Path("unused"))
+    agent = run.spec.make(run.task, run.agent_cfg, 0)
+    assert isinstance(agent, Agent)
+    assert run.spec.movable == hasattr(agent, "to_device") or (name == "mpc_oracle" and not agent.movable)
+    assert run.spec.starts_from_run == hasattr(agent, "init_policy")
+    assert run.spec.takes_demos == bool(overrides)
