@@ -3,6 +3,7 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -105,6 +106,20 @@ def test_ibrl_logs_how_often_the_start_policy_acts_and_survives_a_resume(bc_run,
     bc = load_checkpoint(bc_run / "checkpoint.pt")["agent"]["policy"]
     assert all(torch.equal(start[k], bc[k]) for k in bc)  # the frozen start is still the bc policy
     assert len(_rows(out)) == 2 and _rows(out)[1]["start_share"] != ""
+    # and it acts as the bc run does, inputs normalised as bc normalised them (init_norm=keep), on fixed states
+    import testbed
+    from testbed.loop import from_run_dir, load_agent, make_agent
+    from testbed.tasks import get_task
+
+    run = from_run_dir(out)
+    agent = make_agent(run)
+    load_agent(run, agent, load_checkpoint(out / "checkpoint.pt"), "ibrl")
+    env = get_task("FetchReach").make_env()
+    obs = [env.reset(seed=s)[0] for s in range(8)]
+    batch = {k: np.stack([o[k] for o in obs]).astype(np.float32) for k in obs[0]}
+    with torch.no_grad():
+        start_actions = agent.rule.act(agent.start, agent._inputs(batch["observation"], batch["desired_goal"]), False)
+    np.testing.assert_allclose(start_actions.numpy(), testbed.load_policy(bc_run).predict(batch), atol=1e-5)
 
 
 def test_init_from_bad_sources(bc_run, tmp_path):

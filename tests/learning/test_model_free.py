@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from testbed.loop import from_run_dir, resolve, train
@@ -36,7 +37,10 @@ def test_ddpg_and_ppo_run_and_log_on_sparse_push(tmp_path):
     # the seed thesis: neither learns FetchPush; here they only have to run and log
     for agent in ("ddpg", "ppo"):
         rows = _train("FetchPush", agent, tmp_path, Budget(epochs=1), "n_cycles=1")
-        assert len(rows) == 1 and 0.0 <= rows[0]["test_success_rate"] <= 1.0
+        rate = rows[0]["test_success_rate"]
+        assert len(rows) == 1 and 0 <= rate <= 1 and abs(10 * rate - round(10 * rate)) < 1e-9  # of 10 episodes
+        losses = {k: v for k, v in rows[0].items() if k.endswith("loss")}
+        assert losses and all(np.isfinite(v) for v in losses.values()), rows[0]  # it updated, and sanely
         assert (tmp_path / f"FetchPush__{agent}" / "metrics.csv").exists()
 
 

@@ -181,10 +181,13 @@ def test_n_step_targets_sum_the_relabelled_rewards_and_bootstrap_n_steps_later(w
 
 
 def test_n_step_is_an_option_of_the_agent_and_her_bc_refuses_it():
-    agent = OffPolicyAgent(REACH, OffPolicyConfig(n_step=3, n_cycles=1, n_batches=2, batch_size=8), "td3")
-    with Collector(REACH, 2, 0, seed=0) as c:
-        stats = next(agent.learn(c, Budget(epochs=1)))
-    assert np.isfinite(stats.losses["critic_loss"])
+    losses = []
+    for n in (1, 3):  # same seed, same data: only the targets differ, so an ignored n_step shows as equal losses
+        torch.manual_seed(0)
+        agent = OffPolicyAgent(REACH, OffPolicyConfig(n_step=n, n_cycles=1, n_batches=2, batch_size=8), "td3", 0)
+        with Collector(REACH, 2, 0, seed=0) as c:
+            losses.append(next(agent.learn(c, Budget(epochs=1))).losses["critic_loss"])
+    assert all(np.isfinite(losses)) and losses[0] != losses[1], losses
     with pytest.raises(ValueError, match="n_step"):
         OffPolicyConfig(n_step=0)
     from agents.her_bc import HerBCConfig
@@ -204,6 +207,14 @@ def test_energy_priority_draws_episodes_in_which_the_object_moved():
     pushed.achieved[0, 21:, 0] += 0.1
     energy = trajectory_energy(np.concatenate([still.achieved, pushed.achieved]))
     assert energy[0] == 0 and energy[1] == pytest.approx(0.5 * 0.25**2, rel=1e-3)  # rest -> 0.25 m/s, once
+    lifted, jerked = _episodes(task, 1, rng), _episodes(task, 1, rng)
+    lifted.achieved[:] = jerked.achieved[:] = 0.4
+    lifted.achieved[0, 10:16, 2] += np.linspace(0, 0.05, 6)  # 1 cm a step for 5 steps (0.25 m/s), then held
+    lifted.achieved[0, 16:, 2] += 0.05
+    jerked.achieved[0, 10:, 2] += 0.1  # 10 cm in one step: its rise is clipped
+    lift = trajectory_energy(np.concatenate([lifted.achieved, jerked.achieved]))
+    assert lift[0] == pytest.approx(9.81 * 0.05 + 0.5 * 0.25**2, rel=1e-3)  # the potential term counts
+    assert lift[1] == pytest.approx(0.5, rel=1e-6)  # one step's rise, clipped to 0.5
     replay = EpisodeReplay(10_000, task.horizon, task.obs_dim, task.goal_dim, task.act_dim, "energy")
     replay.add(still)
     replay.add(pushed)
