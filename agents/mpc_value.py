@@ -75,7 +75,7 @@ class MPCValueConfig(OffPolicyConfig):
     """weight of the critic's value at the horizon (0: plain MPC on the shaped reward)"""
     value_ramp: int = 0
     """env steps over which that weight rises linearly from 0 to value_weight (0: full weight from the start):
-    an untrained critic steers plans away from the object (bench/RESULTS.md, issue 11)"""
+    an untrained critic steers plans away from the object (bench/RESULTS.md, chapter 2)"""
     test_policy: str = "plan"
     """what the deterministic policy (test episodes, `testbed eval`, `demos collect --expert`) acts with:
     plan (MPC on the model, scored by the critic) or actor (the HER actor alone, as ddpg_her tests; the

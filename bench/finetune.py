@@ -14,7 +14,7 @@ Prints per agent: the bc start, the test success of each epoch, the dip (start m
 after the switch; the target: <= 0.2; also start minus the lowest mean of 3 consecutive tests, since the lowest
 of 25 readings of 20 episodes each sits ~0.2 under a steady policy's success by noise alone) and the env steps
 to 0.9. The from-scratch figures to compare with are
-the tuned runs of bench/RESULTS.md (issue 9: FetchPush 0.9 at a median of 220k env steps).
+the tuned runs of bench/RESULTS.md (chapter 1: FetchPush 0.9 at a median of 220k env steps).
 """
 
 from __future__ import annotations

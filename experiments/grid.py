@@ -53,7 +53,7 @@ def demo_id(task: str) -> str:
 
 ORACLE_EXPERT = ("rollouts_per_epoch=1", "population=16", "horizon=8", "iterations=2", "n_test=10", "n_workers=0")
 """the mpc_oracle planner that demonstrates tasks without a scripted expert (the Hand tasks: 0.80-0.90
-success at ~6.5 env steps/s, bench/RESULTS.md, issue 12); one epoch of it makes the expert's run folder"""
+success at ~6.5 env steps/s, bench/RESULTS.md, chapter 3); one epoch of it makes the expert's run folder"""
 
 
 def _takes_demos(agent: str) -> bool:

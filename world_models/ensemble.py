@@ -45,7 +45,7 @@ PROPAGATIONS = ("ts1", "tsinf", "mean")
 PLAN_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 BF16_FLAGS = ("amx_bf16", "avx512_bf16", "bf16")
 """CPU flags (Linux /proc/cpuinfo; bf16: aarch64's) of native bfloat16 matmuls; without them oneDNN emulates
-bf16, measured ~23x slower than float32 per plan (AMD EPYC with AVX2, bench/RESULTS.md session 9)"""
+bf16, measured ~23x slower than float32 per plan (AMD EPYC with AVX2, bench/RESULTS.md, chapter 2)"""
 
 MAX_LOGVAR_INIT, MIN_LOGVAR_INIT = 0.5, -10.0
 """where the soft bounds of the standardised log-variance start (PETS' values)"""

@@ -34,8 +34,8 @@ def test_a_checkpoint_written_with_plain_ndarrays_still_loads(tmp_path):
 
 
 def test_a_replay_is_stored_as_raw_bytes_not_pickled(tmp_path):
-    """torch.save pickles an ndarray ~30x slower than a tensor of the same bytes (bench/RESULTS.md, session
-    15): the checkpoint holds the array as one tensor storage, its bytes as they are."""
+    """torch.save pickles an ndarray ~30x slower than a tensor of the same bytes (bench/RESULTS.md, chapter
+    4): the checkpoint holds the array as one tensor storage, its bytes as they are."""
     obs = np.random.default_rng(0).random((1000, 25), dtype=np.float32)
     save_checkpoint(tmp_path, {"agent": {"obs": obs}})
     with zipfile.ZipFile(tmp_path / "checkpoint.pt") as z:
