@@ -4,6 +4,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from experiments.cli import compare_command, report_command
 from experiments.estimate import hours_left, print_estimate
 from experiments.grid import _takes_demos, cell_dir, cells, check_cells, collect_demos, prepare, run_grid
 from experiments.presets import PRESETS, Preset, load_grid, make_grid
@@ -150,3 +151,5 @@ REGISTERED.update(PRESETS)
 COMMANDS["compare"] = compare
 COMMANDS["report"] = report
 SUBCOMMANDS["tune"] = tune
+SUBCOMMANDS["compare"] = compare_command
+SUBCOMMANDS["report"] = report_command

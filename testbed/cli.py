@@ -27,7 +27,7 @@ from rich.table import Table  # noqa: E402
 
 from testbed.errors import UserError  # noqa: E402
 from testbed.fmt import format_duration, make_console  # noqa: E402
-from testbed.registry import AGENTS, COMMANDS, PRESETS, SUBCOMMANDS, load_plugins  # noqa: E402
+from testbed.registry import AGENTS, SUBCOMMANDS, load_plugins  # noqa: E402
 from testbed.tasks import TASKS, get_task  # noqa: E402
 from testbed.types import Budget  # noqa: E402
 
@@ -240,42 +240,6 @@ def evaluate_cmd(
         console.print(f"wrote {video} ({len(frames)} frames): the first {len(shown)} episodes scored above, {about}")
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def compare(
-    ctx: typer.Context,
-    preset: str | None = typer.Option(None, help="grid preset, see `testbed compare --list` (default: families)"),
-    grid: Path | None = typer.Option(None, help="a grid file (TOML: tasks, agents, seeds, steps or epochs, "
-                                     "overrides, agent_overrides, demo_episodes, improvement, until) instead "
-                                     "of a preset"),
-    tasks: str | None = typer.Option(None, help="a grid from the command line: comma-separated tasks"),
-    agents: str | None = typer.Option(None, help="with --tasks: comma-separated agents"),
-    seeds: str = typer.Option("0", help="with --tasks: seeds, e.g. 0-4 or 0,3,7"),
-    steps: int | None = typer.Option(None, help="with --tasks: env steps per run, the same for every row "
-                                     "(default 100,000)"),
-    epochs: int | None = typer.Option(None, help="not taken: a grid's budget is env steps (--steps)"),
-    out: Path | None = typer.Option(None, help="report folder (default reports/<grid>); an existing one is resumed"),
-    jobs: int = typer.Option(0, help="runs in parallel (0 = one per core; with --address the cluster decides)"),
-    backend: str = typer.Option("local", help="local (one process per cell) or ray (pip install -e '.[ray]')"),
-    address: str | None = typer.Option(None, help="with --backend ray: HOST:PORT of a running Ray cluster "
-                                       "(`ray start --head`); --out must then be on a filesystem every node sees"),
-    dry_run: bool = typer.Option(False, "--dry-run", help="print the cells and an estimate of CPU-hours; run nothing"),
-    list_presets: bool = typer.Option(False, "--list", help="list the presets and exit"),
-) -> None:
-    """Train a grid (tasks x agents x seeds) and write report.md, success.png and results.csv. The grid is a
-    preset, a --grid file, or --tasks/--agents/--seeds lists; extra `field=value` arguments apply to every run."""
-    load_plugins()
-    if list_presets:
-        for p in PRESETS.values():
-            console.print(f"{p.name}: {p.summary}")
-        return
-    if jobs < 0:
-        raise UserError(f"--jobs must be >= 0, got {jobs}")
-    COMMANDS["compare"](preset=preset, grid=grid, tasks=tasks, agents=agents, seeds=seeds, steps=steps,
-                        epochs=epochs, overrides=list(ctx.args), out=out, jobs=jobs or os.cpu_count() or 1,
-                        dry_run=dry_run, console=console,
-                        backend=backend, address=address)
-
-
 @app.command()
 def export(
     run_dir: Path = typer.Argument(..., help="a run directory written by `testbed train`"),
@@ -287,15 +251,6 @@ def export(
 
     export_policy(run_dir, out)
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): testbed.load_policy({str(out)!r})")
-
-
-@app.command()
-def report(report_dir: Path = typer.Argument(..., help="a folder `testbed compare` wrote (with its preset.json)"),
-           ) -> None:
-    """Write a comparison's report.md, results.csv and figures again from its files alone (preset.json, and
-    each run's config.json and metrics.csv): e.g. bench/manipulation after more cells finished."""
-    load_plugins()
-    COMMANDS["report"](report_dir, console)
 
 
 INTERRUPTED = 130
