@@ -80,6 +80,9 @@ class DAPGConfig:
     """initial log std of the action noise (kept by behaviour cloning, then learned by NPG)"""
 
     def __post_init__(self) -> None:
+        if not -20 <= self.init_log_std <= 2:
+            raise ValueError(f"init_log_std must be in [-20, 2] (a std of at most e^2 ~ 7 for actions in [-1, 1]), "
+                             f"got {self.init_log_std}")
         if not self.demos:
             raise ValueError("dapg needs a dataset: --demos ID (see `testbed demos list`)")
         if self.activation not in ACTIVATIONS:

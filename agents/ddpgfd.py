@@ -50,6 +50,9 @@ class DDPGfDConfig(OffPolicyConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if not (0 <= self.alpha <= 1 and 0 <= self.beta <= 1):
+            raise ValueError(f"alpha (priority exponent) and beta (importance-weight exponent) are in [0, 1]; got "
+                             f"{self.alpha} and {self.beta}")
         if not self.demos:
             raise ValueError("ddpgfd needs a dataset: --demos ID (see `testbed demos list`)")
         require_positive(self, "n_step")

@@ -64,6 +64,9 @@ class PPOConfig:
     inputs keep their meaning) or update (they go on tracking the new data, as from scratch)"""
 
     def __post_init__(self) -> None:
+        if not -20 <= self.init_log_std <= 2:
+            raise ValueError(f"init_log_std must be in [-20, 2] (a std of at most e^2 ~ 7 for actions in [-1, 1]), "
+                             f"got {self.init_log_std}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         if self.init_norm not in INIT_NORMS:

@@ -34,9 +34,14 @@ def field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
+def is_learning_rate(name: str) -> bool:
+    """lr, lr_actor, bc_lr, policy_lr, ...: a step size, which every optimiser here takes in (0, 1]."""
+    return name == "lr" or name.startswith("lr_") or name.endswith("_lr")
+
+
 def build(cls: type, values: dict[str, Any], what: str) -> Any:
     """cls(**values), turning a validation error into a UserError that names `what`. Every float field must
-    be finite (a NaN passes every < and > check) and every learning rate (`lr*`) positive."""
+    be finite (a NaN passes every < and > check) and every learning rate (is_learning_rate) in (0, 1]."""
     types = field_types(cls)
     unknown = sorted(set(values) - set(types))
     if unknown:
@@ -46,8 +51,8 @@ def build(cls: type, values: dict[str, Any], what: str) -> Any:
         kind = typing.get_origin(types.get(name)) or types.get(name)
         if kind is float and isinstance(value, int | float) and not math.isfinite(value):
             raise UserError(f"bad {what} setting: {name} must be a finite number, got {value}")
-        if kind is float and name.startswith("lr") and isinstance(value, int | float) and value <= 0:
-            raise UserError(f"bad {what} setting: {name} must be > 0, got {value}")
+        if kind is float and is_learning_rate(name) and isinstance(value, int | float) and not 0 < value <= 1:
+            raise UserError(f"bad {what} setting: {name} is a learning rate, in (0, 1]; got {value}")
         if kind is not None and kind in (int, float, bool, str) and not isinstance(value, kind) and \
                 not (kind is float and isinstance(value, int) and not isinstance(value, bool)):
             article = "an" if kind is int else "a"

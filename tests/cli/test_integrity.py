@@ -111,8 +111,8 @@ def test_a_dataset_corrupted_after_its_first_episode_is_named_not_used(tmp_path)
 
 @pytest.mark.parametrize("setting, needle", [
     ("lr_critic=inf", "lr_critic must be a finite number"), ("action_l2=nan", "action_l2 must be a finite"),
-    ("her_k=nan", "her_k must be a finite"), ("lr_actor=0", "lr_actor must be > 0"),
-    ("noise_eps=-1", "noise_eps must be >= 0"), ("device=cuda", "device"),
+    ("her_k=nan", "her_k must be a finite"), ("lr_actor=0", "lr_actor is a learning rate, in (0, 1]"),
+    ("lr_critic=3", "in (0, 1]; got 3"), ("noise_eps=-1", "noise_eps must be >= 0"), ("device=cuda", "device"),
 ])
 def test_non_finite_and_out_of_range_settings(setting, needle, tmp_path):
     _assert_clean_error(cli("train", *B, "--epochs", "1", "--out", str(tmp_path / "r"), setting), needle)

@@ -1,5 +1,6 @@
 """Tuned settings shipped as data: named sets per task pattern, under the command line's overrides."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -132,3 +133,15 @@ def test_a_config_json_of_any_wrong_shape_is_named(tmp_path, key, value, said):
     assert said in str(e.value)
     with pytest.raises(UserError, match="is not a table"):
         run_from_config([cfg], tmp_path)
+
+
+@pytest.mark.parametrize("agent, setting, said", [
+    ("ppo", "init_log_std=1e9", "init_log_std must be in [-20, 2]"), ("pilco", "policy_lr=-1", "learning rate"),
+    ("dapg", "bc_lr=2", "learning rate"), ("ddpgfd", "beta=3", "are in [0, 1]"), ("ddpgfd", "alpha=-1", "in [0, 1]"),
+])
+def test_the_field_walks_findings_are_refused(agent, setting, said, tmp_path):
+    """Values the walk over every agent's numeric fields found accepted (bench/RESULTS.md, chapter 5)."""
+    task = "dmc:cartpole-balance" if agent == "pilco" else "FetchReach"
+    demos = ["demos=x"] if agent in ("dapg", "ddpgfd") else []
+    with pytest.raises(UserError, match=re.escape(said)):
+        resolve(task, agent, 0, [*demos, setting], Budget(epochs=1), tmp_path)
