@@ -72,6 +72,9 @@ EPOCH_STEPS = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_b
 for _name, _steps in EPOCH_STEPS.items():
     register_agent(replace(AGENTS[_name], epoch_steps=_steps))
 
+for _name in ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "mpc_value"):
+    register_agent(replace(AGENTS[_name], memory=offpolicy.memory_bytes))
+
 MOVABLE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "ppo", "bc", "dapg", "mpc_mlp",
            "mpc_ensemble", "mpc_value")
 """agents whose networks (and learned world models) move to a device; mpc_oracle and pilco stay on the CPU"""

@@ -167,6 +167,18 @@ def epoch_steps(task: Task, cfg: OffPolicyConfig, n_envs: int) -> int:
     return cycles(task, cfg) * cfg.workers * n_envs * task.horizon
 
 
+def memory_bytes(task: Task, cfg: OffPolicyConfig, n_envs: int) -> int:
+    """What the agent holds once its replays are full: every worker's replay of buffer_size transitions
+    (float32 observation, achieved and desired goal, action; the episode's last observation besides), and
+    the networks with their targets and Adam moments (4 copies of each weight)."""
+    per_step = task.obs_dim + 2 * task.goal_dim + task.act_dim
+    replay = cfg.workers * cfg.buffer_size * per_step * 4 * (task.horizon + 1) // task.horizon
+    width, depth = cfg.hidden, cfg.layers
+    inp = task.obs_dim + task.goal_dim
+    weights = (inp * width + (depth - 1) * width * width + width * task.act_dim) * (1 + max(cfg.n_critics, 2))
+    return int(replay + 4 * 4 * weights)
+
+
 class OffPolicyAgent:
     """A goal-conditioned actor-critic; `rule` picks DDPG, TD3 or SAC."""
 

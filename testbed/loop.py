@@ -232,6 +232,31 @@ def make_agent(run: Run) -> Any:
     return place(run.spec.make(run.task, run.agent_cfg, run.seed), run)
 
 
+def check_memory(run: Run, available: int | None = None) -> None:
+    """UserError before anything is built if the run's agent would hold more than the machine's available
+    memory (MemAvailable of /proc/meminfo; not checked where that is unknown)."""
+    if run.spec.memory is None:
+        return
+    need = run.spec.memory(run.task, run.agent_cfg, run.train_cfg.n_envs)
+    available = available if available is not None else available_memory()
+    if available is not None and need > available:
+        raise UserError(f"this run would hold about {need / 2**30:,.1f} GiB (its replay of buffer_size "
+                        f"transitions per worker, and its networks) and the machine has {available / 2**30:,.1f} "
+                        "GiB available; lower buffer_size (or workers, hidden)")
+
+
+def available_memory() -> int | None:
+    """Bytes the kernel says a new process can use without swapping (MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
 OnEpoch = Callable[[dict[str, Any]], None]
 
 
@@ -271,6 +296,7 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
     """
     torch.set_num_threads(run.train_cfg.torch_threads or os.cpu_count() or 1)
     seed_everything(run.seed)
+    check_memory(run)
     agent = make_agent(run)  # before the run folder exists: an agent's bad input leaves nothing behind
     started = [f for f in START_SETTINGS if getattr(run.agent_cfg, f, False)]
     if run.init_from is None and not resume and started:

@@ -36,6 +36,9 @@ class AgentSpec:
     epoch_steps: Callable[[Task, Any, int], int] | None = None
     """env steps one epoch spends, from the task, the agent's config and the run's n_envs (0: none, as bc);
     None where it is not fixed. A grid's evaluation points must be multiples of it"""
+    memory: Callable[[Task, Any, int], int] | None = None
+    """bytes its agents hold at their largest (a full replay, the networks), from the task, the config and
+    the run's n_envs; checked against the machine's free memory before a run starts. None: small"""
     movable: bool = False
     """its agents can put their networks and updates on another device (testbed.protocols.Movable)"""
     starts_from_run: bool = False

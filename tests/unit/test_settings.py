@@ -145,3 +145,17 @@ def test_the_field_walks_findings_are_refused(agent, setting, said, tmp_path):
     demos = ["demos=x"] if agent in ("dapg", "ddpgfd") else []
     with pytest.raises(UserError, match=re.escape(said)):
         resolve(task, agent, 0, [*demos, setting], Budget(epochs=1), tmp_path)
+
+
+def test_a_run_larger_than_the_free_memory_is_refused_before_it_is_built(tmp_path):
+    from testbed.loop import check_memory
+
+    run = resolve("HandManipulateBlockRotateZ", "ddpg_her", 0, ["workers=2"], Budget(epochs=1), tmp_path)
+    need = run.spec.memory(run.task, run.agent_cfg, 2)
+    assert 0.6 * 2**30 < need < 0.8 * 2**30  # two replays of 1M Hand transitions: the 0.72 GiB checkpoint it writes
+    check_memory(run, available=2 * need)
+    with pytest.raises(UserError, match="would hold about 0.7 GiB .* 0.4 GiB available; lower buffer_size"):
+        check_memory(run, available=int(0.4 * 2**30))
+    res = cli("train", "--task", "FetchPush", "--agent", "td3_her", "--epochs", "1", "--out", str(tmp_path / "big"),
+              "buffer_size=100000000", "workers=8")
+    assert res.returncode == 2 and "GiB available" in res.stderr and not (tmp_path / "big").exists()
