@@ -71,7 +71,7 @@ def check_id(dataset_id: str) -> None:
     try:
         namespace, _, _ = parse_dataset_id(dataset_id)
         ok = bool(ID_RE.match(dataset_id)) and namespace is not None and NAMESPACE_REGEX.fullmatch(namespace)
-    except ValueError:
+    except (ValueError, TypeError):  # minari parses an id without -vN into a version of None, then int()s it
         ok = False
     if not ok:
         raise UserError(f"dataset id {dataset_id!r} must look like namespace/name-v0: lower case, a namespace of "

@@ -146,7 +146,7 @@ def test_dataset_ids_minari_refuses_are_refused_before_collecting(tmp_path):
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:
-        for bad in ("t/x-v0", "ab/c.d-v0", "Fetch/x-v0"):
+        for bad in ("t/x-v0", "ab/c.d-v0", "Fetch/x-v0", "fetch-reach/noversion"):
             res = cli("demos", "collect", "--task", "FetchReach", "--episodes", "2", "--id", bad)
             _assert_clean_error(res, "must look like namespace/name-v0")
             assert "collecting" not in res.stdout  # refused before any episode
