@@ -123,7 +123,10 @@ class _Progress:
             left = max(0.0, (self.total or done) - done) / pace if pace > 0 else None
             unit = "env steps" if self.by_steps else "epochs"
             eta = "-" if left is None else format_duration(left)
-            print(f"epoch {int(row['epoch'])}  {unit} {int(done):,}/{int(self.total or done):,}  test success "
+            total = int(self.total or done)  # past the budget (an epoch larger than it): say so, not "1,000/100"
+            of = f"{int(done):,}/{total:,}" if done <= total else \
+                f"{int(done):,} (budget {total:,}: this epoch ends it)"
+            print(f"epoch {int(row['epoch'])}  {unit} {of}  test success "
                   f"{row['test_success_rate']:.2f}  {rate:.0f} steps/s  ETA {eta}", flush=True)
 
 
