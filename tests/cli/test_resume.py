@@ -61,20 +61,34 @@ def test_tensorboard_scalars_equal_metrics_csv_and_survive_a_resume(tmp_path):
         np.testing.assert_allclose([e.value for e in events], [float(r[key]) for r in rows], rtol=1e-6)
 
 
+def _catches_sigterm(pid):
+    """Whether process pid has a SIGTERM handler installed (its SigCgt mask in /proc)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            mask = next(int(line.split()[1], 16) for line in f if line.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return False
+    return bool(mask >> (signal.SIGTERM - 1) & 1)
+
+
 def test_sigterm_at_any_point_of_start_up_is_exit_130_and_leaves_a_resumable_folder(tmp_path):
-    """SIGTERM from the first imports to the first checkpoint (issue 29: once in 15 tries one was lost): exit
-    130 every time, and whatever folder is left either holds no run or resumes to the end."""
+    """SIGTERM from the moment the CLI's handler is in place (before its imports; nothing is written before
+    it) to the first checkpoint (issue 29: once in 15 tries one was lost): exit 130 every time, and whatever
+    folder is left either holds no run or resumes to the end."""
     import subprocess
     import sys
 
     from tests.helpers import REPO
 
     codes = []  # the budget (100 epochs) outlasts every delay: no run ends before its signal
-    for i, delay in enumerate((0.08, 0.15, 0.25, 0.4, 0.6, 0.9, 1.3, 1.8, 2.5, "config", "checkpoint")):
+    for i, delay in enumerate((0.0, 0.05, 0.15, 0.3, 0.5, 0.8, 1.2, 1.8, 2.5, "config", "checkpoint")):
         out = tmp_path / f"r{i}"
         proc = subprocess.Popen([sys.executable, "-m", "testbed.cli", "train", "--task", "FetchReach", "--agent",
                                  "ddpg_her", "--epochs", "100", "--out", str(out), "n_cycles=1", "n_batches=2",
                                  "n_test=1"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        while not _catches_sigterm(proc.pid) and proc.poll() is None:
+            time.sleep(0.001)
+        assert not out.exists()  # the handler is in place before anything is written
         if isinstance(delay, float):
             time.sleep(delay)
         else:
