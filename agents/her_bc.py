@@ -102,27 +102,25 @@ class HerBCAgent(OffPolicyAgent):
         t = self.rng.integers(0, self.task.horizon, n_envs)
         return Starts(on, self.demo_states[ep, t], self.demos.desired[ep, t].astype(np.float64))
 
-    def update(self) -> dict[str, float]:
+    def sample_batch(self) -> tuple[Batch, float]:
+        """batch_size agent transitions (HER-relabelled) followed by demo_batch_size demo transitions (their
+        goals relabelled only as demo_her says); one-step targets."""
         cfg = self.cfg
         rl = self.replay.sample(cfg.batch_size, self.her, self.task.reward, self.rng)
         demo = self.demos.sample(cfg.demo_batch_size, self.demo_her, self.task.reward, self.rng)
-        x, x2, a, r = self.tensors(concat(rl, demo))
-        y = self.td_target(x2, r, self.gamma)
-        q = self.nets.critic(x, a)[0]
-        critic_loss = ((q - y) ** 2).mean()
-        self.critic_step(critic_loss)
-        losses = {"critic_loss": critic_loss.detach().item(), "q_mean": q.detach().mean().item()}
-        if self.actor_due():
-            pi = self.nets.actor(x)
-            q_pi = self.nets.critic(x, pi)[0]
-            rl_loss = -q_pi.mean() + cfg.action_l2 * (pi**2).mean()
-            n = cfg.batch_size
-            keep = torch.ones(cfg.demo_batch_size, device=x.device)
-            if cfg.q_filter:
-                with torch.no_grad():
-                    keep = (self.nets.critic(x[n:], a[n:])[0] > q_pi[n:]).float()
-            bc_loss = (keep * ((pi[n:] - a[n:]) ** 2).sum(-1)).mean()
-            self.actor_step(cfg.rl_weight * rl_loss + cfg.bc_weight * bc_loss)
-            losses |= {"actor_loss": rl_loss.detach().item(), "bc_loss": bc_loss.detach().item(),
-                       "q_filter_pass": keep.mean().item()}
-        return losses
+        return concat(rl, demo), self.gamma
+
+    def actor_terms(self, x: torch.Tensor, a: torch.Tensor,
+                    loss: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """rl_weight x the DDPG actor loss + bc_weight x the squared error to the demo actions (the batch's
+        last demo_batch_size rows), kept only where the critic rates the demo action above the actor's
+        (the Q-filter)."""
+        cfg, n = self.cfg, self.cfg.batch_size
+        pi = self.nets.actor(x[n:])
+        keep = torch.ones(cfg.demo_batch_size, device=x.device)
+        if cfg.q_filter:
+            with torch.no_grad():
+                keep = (self.nets.critic(x[n:], a[n:])[0] > self.nets.critic(x[n:], pi)[0]).float()
+        bc_loss = (keep * ((pi - a[n:]) ** 2).sum(-1)).mean()
+        return cfg.rl_weight * loss + cfg.bc_weight * bc_loss, {"bc_loss": bc_loss.detach().item(),
+                                                                 "q_filter_pass": keep.mean().item()}

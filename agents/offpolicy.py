@@ -340,9 +340,18 @@ class OffPolicyAgent:
         if actor_due:
             if grads is None:
                 actor_loss, extra = self.actor_objective(x)
-            self.actor_step(actor_loss, extra, grads)
             losses["actor_loss"] = actor_loss.detach().item()
+            if grads is None:  # the terms a recipe adds to the actor's loss (her_bc's cloning of demo actions)
+                actor_loss, logged = self.actor_terms(x, a, actor_loss)
+                losses |= logged
+            self.actor_step(actor_loss, extra, grads)
         return losses
+
+    def actor_terms(self, x: torch.Tensor, a: torch.Tensor,
+                    loss: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """The actor's loss with any terms beyond the rule's and the anchor's, on the batch's inputs x (N, X)
+        and actions a (N, A); and what to log of them. None here: agents built on this one add theirs."""
+        return loss, {}
 
     def actor_objective(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
         """The rule's actor loss on inputs x (N, X), plus the anchor's pull towards the start policy while its
