@@ -333,19 +333,24 @@ class OffPolicyAgent:
         critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
         actor_due, grads = self.actor_due(), None
         if actor_due and self.cfg.same_params:  # the actor's loss through the critic before its step
-            actor_loss, extra = self.actor_objective(x)
+            actor_loss, extra, logged = self.actor_loss(x, a)
             grads = torch.autograd.grad(actor_loss, list(self.nets.actor.parameters()))
         self.critic_step(critic_loss)
         losses = {"critic_loss": critic_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item()}
         if actor_due:
             if grads is None:
-                actor_loss, extra = self.actor_objective(x)
-            losses["actor_loss"] = actor_loss.detach().item()
-            if grads is None:  # the terms a recipe adds to the actor's loss (her_bc's cloning of demo actions)
-                actor_loss, logged = self.actor_terms(x, a, actor_loss)
-                losses |= logged
+                actor_loss, extra, logged = self.actor_loss(x, a)
             self.actor_step(actor_loss, extra, grads)
+            losses |= logged
         return losses
+
+    def actor_loss(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, Any, dict[str, float]]:
+        """The actor's whole loss on the batch's inputs x (N, X) and actions a (N, A): the rule's (with the
+        anchor), then the terms a recipe adds; the rule's extra; what to log (actor_loss: the rule's part)."""
+        loss, extra = self.actor_objective(x)
+        logged = {"actor_loss": loss.detach().item()}
+        loss, more = self.actor_terms(x, a, loss)
+        return loss, extra, logged | more
 
     def actor_terms(self, x: torch.Tensor, a: torch.Tensor,
                     loss: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:

@@ -109,3 +109,18 @@ def test_the_spec_declares_what_the_agent_can_do(name, reach_demos):
     assert run.spec.movable == hasattr(agent, "to_device") or (name == "mpc_oracle" and not agent.movable)
     assert run.spec.starts_from_run == hasattr(agent, "init_policy")
     assert run.spec.takes_demos == bool(overrides)
+
+
+def test_her_bc_is_the_shared_update_with_its_terms(reach_demos):
+    """her_bc's batch and BC term ride on the shared update, so settings of that update act on it too:
+    same_params (actor gradient before the critic's step) keeps the BC term and changes the losses."""
+    losses = []
+    for same in ("false", "true"):
+        run = resolve("FetchReach", "her_bc", 0, [f"demos={DEMOS}", "n_cycles=2", "n_batches=5", f"same_params={same}"],
+                      Budget(epochs=1), Path("unused"))
+        torch.manual_seed(0)
+        agent = make_agent(run)
+        with Collector(run.task, 2, 0, seed=0) as c:
+            losses.append(next(agent.learn(c, Budget(epochs=1))).losses)
+    assert all({"bc_loss", "q_filter_pass", "actor_loss"} <= set(x) for x in losses), losses
+    assert losses[0]["actor_loss"] != losses[1]["actor_loss"], losses
