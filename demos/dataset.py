@@ -26,6 +26,7 @@ import numpy as np
 
 from testbed.collect import STATE_SPEC, clear_warm_start
 from testbed.errors import UserError
+from testbed.stopping import unwinding
 from testbed.tasks import Task
 from testbed.types import Episodes
 
@@ -123,7 +124,7 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
             ))
             successes.append(float(batch.success[b, -1]))
     check_room(sum(b.nbytes for batch in episodes for b in batch if isinstance(b, np.ndarray)))
-    with staging_store() as staging:  # written aside, moved into place whole: a kill leaves no half dataset
+    with staging_store() as staging, unwinding():  # written aside, moved into place whole: no half dataset
         with warnings.catch_warnings():  # minari asks for an e-mail address and a code permalink
             warnings.simplefilter("ignore", UserWarning)
             dataset = minari.create_dataset_from_buffers(

@@ -16,6 +16,7 @@ from testbed import runs
 from testbed.errors import UserError
 from testbed.registry import COMMANDS, SUBCOMMANDS
 from testbed.registry import PRESETS as REGISTERED
+from testbed.stopping import unwinding
 
 CLI_STEPS = 100_000
 """env steps per run of a command-line grid without --steps"""
@@ -91,7 +92,7 @@ def compare(*, preset: str | None, grid: Path | None, tasks: str | None, agents:
         if address:
             check_address(address)
     prepare(chosen, report_dir)
-    with runs.hold(report_dir, "report folder"):  # one driver per folder: a second gets one line, not a race
+    with runs.hold(report_dir, "report folder"), unwinding():  # one driver per folder: a second gets one line
         run_chosen(chosen, report_dir, jobs, console, backend, address)
     return report_dir
 

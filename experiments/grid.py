@@ -253,12 +253,12 @@ def run_grid(preset: Preset, report_dir: Path, jobs: int, progress: GridProgress
             # workers take them in submission order, so the first `jobs` of those are the ones at work
             running = [futures[f] for f in futures if f in pending and f.running()][:jobs]
             progress.update(running=set(running))
+        pool.shutdown()  # inside: a signal while the workers are told to stop must still stop them
     except BaseException:  # Ctrl-C, SIGTERM: stop the running cells now (each resumes later)
-        for proc in list(getattr(pool, "_processes", {}).values()):
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):  # None once shut down
             proc.terminate()
         pool.shutdown(wait=False, cancel_futures=True)
         raise
-    pool.shutdown()
     raise_failures(progress)
 
 

@@ -32,6 +32,7 @@ from experiments.space import Dist
 from experiments.stats import SUSTAIN, final_success, steps_to
 from testbed.errors import UserError
 from testbed.runs import atomic
+from testbed.stopping import unwinding
 
 STATE = "tune.json"
 ASK_LOCK = ".ask.lock"
@@ -256,7 +257,7 @@ def run_study(study: Study, out: Path, backend: str = "local") -> Any:
 
     if out.exists() and not (out / STATE).exists() and (not out.is_dir() or any(out.iterdir())):
         raise UserError(f"--out {out} already exists and holds no study; choose another folder")
-    with runs.hold(out, "study folder"):
+    with runs.hold(out, "study folder"), unwinding():
         prepare(study, out)
         if backend == "ray":
             from experiments.ray_grid import import_ray
@@ -276,12 +277,12 @@ def run_study(study: Study, out: Path, backend: str = "local") -> Any:
                 wait(futures)
                 for f in futures:
                     f.result()
+                pool.shutdown()  # inside: a signal while the workers are told to stop must still stop them
             except BaseException:
-                for proc in list(getattr(pool, "_processes", {}).values()):
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):  # None once shut down
                     proc.terminate()
                 pool.shutdown(wait=False, cancel_futures=True)
                 raise
-            pool.shutdown()
         s = _load(study, out)
         write_results(study, out, s)
         return s

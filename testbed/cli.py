@@ -3,23 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import os
 import signal
 import sys
 import time
 from pathlib import Path
 
+from testbed.stopping import stop_now  # noqa: E402  (light: os and signal only)
 
-def _stop_now(signum: int, frame: object) -> None:
-    """Ctrl-C or SIGTERM before main() runs: nothing is written yet, so stop at once (exit 130)."""
-    os.write(2, b"interrupted\n")
-    os._exit(130)
-
-
-# first, before the imports: a signal in the quarter second they take ends the command as one later would
-signal.signal(signal.SIGTERM, _stop_now)
-if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where the shell ignores it (nohup &)
-    signal.signal(signal.SIGINT, _stop_now)
+# first, before the imports: a signal while nothing is written stops at once (exit 130); the commands that
+# write switch to unwinding for that (testbed/stopping.py)
+# not in a grid's worker process, which imports this module as __mp_main__ (its name is set before that import)
+if multiprocessing.current_process().name == "MainProcess":
+    signal.signal(signal.SIGTERM, stop_now)
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not where the shell ignores it (nohup &)
+        signal.signal(signal.SIGINT, stop_now)
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typer  # noqa: E402
@@ -273,22 +272,15 @@ def interrupt_hint(argv: list[str]) -> str:
     return INTERRUPT_HINTS.get(command, "interrupted")
 
 
-def _terminate(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: cleanly, with the resume hint
-
-
 def main() -> None:
     """Entry point: run the app, turning a UserError into one line on stderr and exit code 2."""
-    load_plugins()  # still under _stop_now: nothing is written before the command runs
+    load_plugins()  # under stop_now: nothing is written before the command runs
     for name, sub in SUBCOMMANDS.items():
         if isinstance(sub, typer.Typer):
             app.add_typer(sub, name=name)
         else:  # one command, which may take extra field=value arguments
             app.command(name=name, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})(sub)
     try:
-        signal.signal(signal.SIGTERM, _terminate)  # from here a signal unwinds the command (its hint, exit 130)
-        if signal.getsignal(signal.SIGINT) is _stop_now:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
         rc = app(standalone_mode=False)  # returns the code of a typer.Exit; typer turns Ctrl-C into 130
         if rc == INTERRUPTED:
             print(interrupt_hint(sys.argv[1:]), file=sys.stderr)

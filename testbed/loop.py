@@ -21,6 +21,7 @@ from testbed.errors import UserError
 from testbed.policy import save_policy
 from testbed.registry import AgentSpec, get_agent
 from testbed.seeding import seed_everything
+from testbed.stopping import unwinding
 from testbed.tasks import Task, get_task
 from testbed.types import Budget
 
@@ -306,7 +307,7 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
         if not run.spec.starts_from_run:
             raise UserError(f"agent {run.spec.name!r} cannot start from another run (--init-from)")
         agent.init_policy(source.spec.name, state)
-    with runs.hold(run.run_dir):
+    with runs.hold(run.run_dir), unwinding():  # a signal from here unwinds: files close, children stop
         checkpoint = _restore(run, agent) if resume else None
         if not resume and (run.run_dir / "config.json").exists():
             raise UserError(f"--out {run.run_dir} already holds a run; choose another folder or --resume it")
