@@ -138,11 +138,11 @@ def check_values(dists: list[Dist], task: str, agent: str, seed: int, fixed: lis
     """Every value the space can draw passes the run's own checks with the study's fixed fields (the range
     ends, every choice), before the first trial: a UserError naming the table and the value if not."""
     from testbed.loop import resolve
+    from testbed.settings import as_overrides
 
     for d in dists:
         for value in d.samples():
-            text = str(value).lower() if isinstance(value, bool) else str(value)
             try:
-                resolve(task, agent, seed, [*fixed, f"{d.name}={text}"], budget, Path("unused"))
+                resolve(task, agent, seed, [*fixed, *as_overrides({d.name: value})], budget, Path("unused"))
             except UserError as e:
                 raise UserError(f"--space {path}: [{d.name}] {value!r}: {e}") from None

@@ -28,10 +28,12 @@ from typing import Any
 
 import numpy as np
 
+from experiments.grid import WHERE
 from experiments.space import Dist
 from experiments.stats import SUSTAIN, final_success, steps_to
 from testbed.errors import UserError
 from testbed.runs import atomic
+from testbed.settings import as_overrides
 from testbed.stopping import unwinding
 
 STATE = "tune.json"
@@ -147,16 +149,11 @@ def _run_trial(study: Study, out: Path, trial: Any) -> float:
     return score(study, rows)
 
 
-WHERE = ("n_workers", "torch_threads", "device")
-"""fields that say where a trial runs, not how it learns: not written into best.toml"""
-
-
 def trial_overrides(study: Study, values: dict[str, Any]) -> list[str]:
     """A trial's field=value list: one process and one torch thread per trial when trials run side by side
     (as a grid's cells do), then the study's fixed fields, then the trial's values."""
     per_trial = ["n_workers=0", "torch_threads=1"] if study.jobs > 1 else []
-    drawn = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in values.items()]
-    return [*per_trial, *study.overrides, *drawn]
+    return [*per_trial, *study.overrides, *as_overrides(values)]
 
 
 def _load(study: Study, out: Path, worker_index: int = 0) -> Any:
@@ -329,7 +326,7 @@ def write_best(study: Study, out: Path, number: int, value: float, params: dict[
         "# with more seeds before citing it. Apply with",
         f"#   testbed train --task {study.task} --agent {study.agent} settings={out / 'best.toml'}",
         f'[{study.name}."{study.task}"]',
-        *(f"{k} = {_toml(v)}" for k, v in baked.items() if k not in WHERE),
+        *(f"{k} = {_toml(v)}" for k, v in baked.items() if k not in WHERE),  # where it ran is not how it learnt
     ]
     with atomic(out / "best.toml") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
