@@ -98,12 +98,6 @@ def place(agent: Any, run: Run) -> Any:
     return agent
 
 
-def evaluate(agent: Any, collector: Collector, n_episodes: int) -> tuple[float, float]:
-    """(success rate at the final step, mean return) of the deterministic policy over n_episodes."""
-    success, returns, _ = score_episodes(agent, collector, n_episodes)
-    return float(np.mean(success)), float(np.mean(returns))
-
-
 def score_episodes(agent: Any, collector: Collector, n_episodes: int) -> tuple[list[float], list[float], list[Any]]:
     """The success at the final step and the return of each of n_episodes deterministic test episodes, and
     the collector's Episodes batches they came from (their reset seeds and actions replay them exactly)."""
