@@ -1,9 +1,9 @@
 """Learners that act in an env. Importing this package registers them in testbed.registry.AGENTS."""
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
-from agents import dapg, mpc, offpolicy, ppo
+from agents import dapg, memory, mpc, offpolicy, ppo
 from agents.bc import BCAgent, BCConfig
 from agents.dapg import DAPGAgent, DAPGConfig
 from agents.ddpgfd import DDPGfDAgent, DDPGfDConfig
@@ -14,10 +14,11 @@ from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from agents.pilco import PILCO_SPEC
 from agents.ppo import PPOAgent, PPOConfig
 from agents.rlpd import RLPDAgent, RLPDConfig
+from testbed.config import config_class
 from testbed.registry import AGENTS, AgentSpec, register_agent
 
 
-@dataclass(frozen=True)
+@config_class
 class PlainReplayConfig(OffPolicyConfig):
     """DDPG without hindsight: the replay keeps the goals it saw."""
 
@@ -72,8 +73,13 @@ EPOCH_STEPS = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_b
 for _name, _steps in EPOCH_STEPS.items():
     register_agent(replace(AGENTS[_name], epoch_steps=_steps))
 
-for _name in ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "mpc_value"):
-    register_agent(replace(AGENTS[_name], memory=offpolicy.memory_bytes))
+MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd"),
+                          offpolicy.memory_bytes),
+          "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
+          "mpc_mlp": memory.mpc("mlp"), "mpc_ensemble": memory.mpc("ensemble"), "mpc_oracle": memory.mpc("mujoco")}
+"""what each agent holds once built and full, checked before a run starts (pilco's GP: not estimated)"""
+for _name, _memory in MEMORY.items():
+    register_agent(replace(AGENTS[_name], memory=_memory))
 
 MOVABLE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "ppo", "bc", "dapg", "mpc_mlp",
            "mpc_ensemble", "mpc_value")

@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Iterator
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -21,7 +20,7 @@ from torch import nn
 from agents.nets import ACTIVATIONS, mlp
 from demos import dataset as ds
 from testbed.collect import Collector
-from testbed.config import require_positive
+from testbed.config import STEP_SIZE, Range, between, config_class, one_of
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
@@ -29,41 +28,34 @@ from testbed.types import Budget, EpochStats, Obs
 HEADS = ("mse", "gaussian")
 
 
-@dataclass(frozen=True)
+@config_class
 class BCConfig:
     """Behaviour cloning settings."""
 
     demos: str = ""
     """Minari dataset id of the demonstrations (required), e.g. fetch-reach/scripted-v0"""
-    head: str = "mse"
+    head: Annotated[str, one_of(*HEADS)] = "mse"
     """mse (deterministic) or gaussian (NLL, learned std)"""
-    passes: int = 20
+    passes: Annotated[int, between(1, 10_000)] = 20
     """passes over the training demos per epoch"""
-    batch_size: int = 256
+    batch_size: Annotated[int, between(1, 1_000_000)] = 256
     """transitions per gradient step"""
-    lr: float = 1e-3
+    lr: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate"""
-    hidden: int = 256
+    hidden: Annotated[int, between(1, 16_384)] = 256
     """units per hidden layer"""
-    layers: int = 3
+    layers: Annotated[int, between(1, 64)] = 3
     """hidden layers"""
-    activation: str = "relu"
+    activation: Annotated[str, one_of(*ACTIVATIONS)] = "relu"
     """relu or tanh between hidden layers (tanh to fine-tune the policy with ppo: --init-from)"""
-    val_frac: float = 0.1
+    val_frac: Annotated[float, Range(0.0, 1.0, lo_open=True, hi_open=True)] = 0.1
     """fraction of episodes held out for validation"""
-    patience: int = 3
+    patience: Annotated[int, between(1, 100_000)] = 3
     """epochs without a better validation loss before stopping"""
 
     def __post_init__(self) -> None:
         if not self.demos:
             raise ValueError("bc needs a dataset: --demos ID (see `testbed demos list`)")
-        if self.head not in HEADS:
-            raise ValueError(f"head must be one of {', '.join(HEADS)}, got {self.head!r}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
-        if not 0.0 < self.val_frac < 1.0:
-            raise ValueError("val_frac must be in (0, 1)")
-        require_positive(self, "passes", "batch_size", "hidden", "layers", "patience")
 
 
 class BCPolicy(nn.Module):

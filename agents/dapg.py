@@ -17,8 +17,7 @@ that changes the policy. Timeouts are truncations: V(s_T) bootstraps the last st
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -28,72 +27,61 @@ from agents.nets import ACTIVATIONS
 from agents.ppo import ActorCritic, gae, sample_rollouts
 from demos import dataset as ds
 from testbed.collect import Collector
-from testbed.config import require_positive
+from testbed.config import FRACTION, STEP_SIZE, above, at_least, between, config_class, one_of
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
 
 
-@dataclass(frozen=True)
+@config_class
 class DAPGConfig:
     """Hyper-parameters of DAPG (NPG and demo weights after mjrl's DAPG configs; networks sized as bc's)."""
 
     demos: str = ""
     """Minari dataset id of the demonstrations (required), e.g. fetch-reach-dense/scripted-v0"""
-    rollouts: int = 10
+    rollouts: Annotated[int, between(1, 10_000)] = 10
     """rollouts of every env per epoch, then one NPG step (10 x 2 envs x 50 steps = 1,000 env steps)"""
-    kl_delta: float = 0.05
+    kl_delta: Annotated[float, above(0)] = 0.05
     """KL(old || new) the step is scaled to, by its quadratic estimate"""
-    lam0: float = 0.1
+    lam0: Annotated[float, at_least(0)] = 0.1
     """demo weight at the first NPG step, in units of the batch's largest (standardised) advantage"""
-    lam1: float = 0.95
+    lam1: Annotated[float, FRACTION] = 0.95
     """decay of the demo weight per NPG step"""
-    gamma: float = 0.98
+    gamma: Annotated[float, above(0, 1)] = 0.98
     """discount"""
-    gae_lambda: float = 0.97
+    gae_lambda: Annotated[float, FRACTION] = 0.97
     """GAE lambda"""
-    cg_iters: int = 10
+    cg_iters: Annotated[int, between(1, 10_000)] = 10
     """conjugate gradient iterations for F x = g"""
-    cg_damping: float = 1e-4
+    cg_damping: Annotated[float, at_least(0)] = 1e-4
     """added to the Fisher-vector product (F + damping I) x"""
-    vf_epochs: int = 5
+    vf_epochs: Annotated[int, between(1, 10_000)] = 5
     """passes of the value regression over each epoch's rollouts"""
-    vf_batch: int = 64
+    vf_batch: Annotated[int, between(1, 1_000_000)] = 64
     """transitions per value gradient step"""
-    vf_lr: float = 1e-3
+    vf_lr: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate of the value baseline"""
-    bc_epochs: int = 60
+    bc_epochs: Annotated[int, at_least(0, 10_000)] = 60
     """passes over the demos in the behaviour-cloning pretraining (epoch 1)"""
-    bc_batch: int = 256
+    bc_batch: Annotated[int, between(1, 1_000_000)] = 256
     """demo pairs per behaviour-cloning step"""
-    bc_lr: float = 1e-3
+    bc_lr: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate of the behaviour cloning"""
-    hidden: int = 256
+    hidden: Annotated[int, between(1, 16_384)] = 256
     """units per hidden layer (policy and value); bc's size: 2 x 64 clones FetchPush's expert too poorly"""
-    layers: int = 3
+    layers: Annotated[int, between(1, 64)] = 3
     """hidden layers"""
-    activation: str = "tanh"
+    activation: Annotated[str, one_of(*ACTIVATIONS)] = "tanh"
     """tanh or relu between hidden layers"""
     squash: bool = True
     """tanh on the policy mean (in [-1, 1], as the demo actions)"""
-    init_log_std: float = -1.0
-    """initial log std of the action noise (kept by behaviour cloning, then learned by NPG)"""
+    init_log_std: Annotated[float, between(-20, 2)] = -1.0
+    """initial log std of the action noise (kept by behaviour cloning, then learned by NPG; at most 2: a std of
+    e^2 ~ 7 for actions in [-1, 1])"""
 
     def __post_init__(self) -> None:
-        if not -20 <= self.init_log_std <= 2:
-            raise ValueError(f"init_log_std must be in [-20, 2] (a std of at most e^2 ~ 7 for actions in [-1, 1]), "
-                             f"got {self.init_log_std}")
         if not self.demos:
             raise ValueError("dapg needs a dataset: --demos ID (see `testbed demos list`)")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
-        require_positive(self, "rollouts", "cg_iters", "vf_epochs", "vf_batch", "bc_batch", "hidden", "layers")
-        if self.bc_epochs < 0:
-            raise ValueError("bc_epochs must be >= 0")
-        if not (self.kl_delta > 0 and self.lam0 >= 0 and 0 <= self.lam1 <= 1 and self.cg_damping >= 0):
-            raise ValueError("need kl_delta > 0, lam0 >= 0, 0 <= lam1 <= 1, cg_damping >= 0")
-        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.vf_lr > 0 and self.bc_lr > 0):
-            raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, vf_lr > 0, bc_lr > 0")
 
 
 def conjugate_gradient(fvp: Callable[[torch.Tensor], torch.Tensor], g: torch.Tensor, iters: int) -> torch.Tensor:

@@ -9,21 +9,20 @@ the agent's ring of episodes follows.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 
 from agents.her_bc import concat, demo_replay, load_demos
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
-from testbed.config import require_positive
+from testbed.config import FRACTION, at_least, config_class
 from testbed.per import SumTree, importance_weights, sample_slots
 from testbed.tasks import Task
 from testbed.types import Episodes
 
 
-@dataclass(frozen=True)
+@config_class
 class DDPGfDConfig(OffPolicyConfig):
     """DDPG+HER settings plus DDPGfD's replay and losses."""
 
@@ -31,37 +30,29 @@ class DDPGfDConfig(OffPolicyConfig):
     """Minari dataset id of the demonstrations (required)"""
     n_step: int = 3
     """steps of the n-step return (1 turns the n-step loss into a second 1-step loss)"""
-    n_step_weight: float = 1.0
+    n_step_weight: Annotated[float, at_least(0)] = 1.0
     """weight of the n-step TD loss beside the 1-step one"""
-    weight_decay: float = 1e-5
+    weight_decay: Annotated[float, at_least(0)] = 1e-5
     """L2 weight decay of actor and critic"""
-    pretrain_steps: int = 1000
+    pretrain_steps: Annotated[int, at_least(0, 1_000_000)] = 1000
     """updates on the demos alone before the first rollout"""
-    alpha: float = 0.6
+    alpha: Annotated[float, FRACTION] = 0.6
     """priority exponent (0 = uniform sampling)"""
-    beta: float = 0.6
+    beta: Annotated[float, FRACTION] = 0.6
     """importance-weight exponent (1 = full correction)"""
-    eps: float = 1e-3
+    eps: Annotated[float, at_least(0)] = 1e-3
     """priority floor of every transition"""
-    eps_demo: float = 1.0
+    eps_demo: Annotated[float, at_least(0)] = 1.0
     """priority bonus of demo transitions"""
-    lambda_grad: float = 1.0
+    lambda_grad: Annotated[float, at_least(0)] = 1.0
     """weight of the actor-gradient term |grad_a Q|^2 in the priority"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not (0 <= self.alpha <= 1 and 0 <= self.beta <= 1):
-            raise ValueError(f"alpha (priority exponent) and beta (importance-weight exponent) are in [0, 1]; got "
-                             f"{self.alpha} and {self.beta}")
         if not self.demos:
             raise ValueError("ddpgfd needs a dataset: --demos ID (see `testbed demos list`)")
-        require_positive(self, "n_step")
         if self.workers != 1:
             raise ValueError("ddpgfd keeps one prioritised replay: workers must be 1")
-        for name in ("n_step_weight", "weight_decay", "pretrain_steps", "alpha", "beta", "eps", "eps_demo",
-                     "lambda_grad"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0")
 
 
 class DDPGfDAgent(OffPolicyAgent):

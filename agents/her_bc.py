@@ -11,38 +11,38 @@ openai/baselines runs it (agents/settings/her_bc.toml).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
 
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from demos import dataset as ds
-from testbed.config import require_positive
+from testbed.config import FRACTION, at_least, between, config_class, one_of
 from testbed.errors import UserError
-from testbed.replay import EpisodeReplay, HerConfig
+from testbed.replay import HER_STRATEGIES, EpisodeReplay, HerConfig
 from testbed.tasks import Task
 from testbed.types import Batch, Episodes, Starts
 
 
-@dataclass(frozen=True)
+@config_class
 class HerBCConfig(OffPolicyConfig):
     """DDPG+HER settings plus the demonstration terms."""
 
     demos: str = ""
     """Minari dataset id of the demonstrations (required), e.g. fetch-pick-and-place/scripted-v0"""
-    demo_batch_size: int = 128
+    demo_batch_size: Annotated[int, between(1, 1_000_000)] = 128
     """demo transitions in every update, beside batch_size agent transitions"""
-    bc_weight: float = 1.0
+    bc_weight: Annotated[float, at_least(0)] = 1.0
     """weight of the BC loss (squared action error summed over action dims, mean over the demo batch)"""
-    rl_weight: float = 0.001
+    rl_weight: Annotated[float, at_least(0)] = 0.001
     """weight of the DDPG actor loss (-Q + action_l2 term); Nair et al. keep it 1000x below the BC term,
     so the actor clones the demos where the Q-filter passes and moves by the critic elsewhere"""
     q_filter: bool = True
     """clone a demo action only where Q(s, a_demo) > Q(s, pi(s))"""
-    demo_her: str = "none"
+    demo_her: Annotated[str, one_of(*HER_STRATEGIES)] = "none"
     """relabelling of demo goals: none keeps the goal the demo pursued (future, final, episode: as her)"""
-    demo_resets: float = 0.0
+    demo_resets: Annotated[float, FRACTION] = 0.0
     """fraction of training episodes that start from a state of a recorded demo (a uniform step of a uniform
     demo, restored with mj_setState) pursuing that demo's goal (Nair et al.); test episodes never do"""
 
@@ -50,16 +50,10 @@ class HerBCConfig(OffPolicyConfig):
         super().__post_init__()
         if not self.demos:
             raise ValueError(f"{type(self).__name__} needs a dataset: --demos ID (see `testbed demos list`)")
-        HerConfig(self.demo_her, self.her_k)
-        require_positive(self, "demo_batch_size")
         if self.workers != 1:
             raise ValueError("her_bc draws its own batch composition: workers must be 1")
         if self.n_step != 1:
             raise ValueError("her_bc learns from one-step targets: n_step must be 1")
-        if self.bc_weight < 0 or self.rl_weight < 0:
-            raise ValueError("bc_weight and rl_weight must be >= 0")
-        if not 0.0 <= self.demo_resets <= 1.0:
-            raise ValueError(f"demo_resets must be in [0, 1], got {self.demo_resets}")
 
 
 def load_demos(task: Task, dataset_id: str) -> Episodes:

@@ -12,8 +12,8 @@ records them and hands them over as obs["state"].
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import fields
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -21,24 +21,28 @@ import torch
 from planners import PLANNERS, make_planner
 from planners.base import plan_together
 from testbed.collect import Collector
-from testbed.config import build, require_positive, split_overrides
+from testbed.config import at_least, between, build, config_class, one_of, split_overrides
 from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
 from world_models.common import episode_transitions, part_errors
-from world_models.cost import CostConfig, make_batched_cost, make_cost
+from world_models.cost import PARTICLES, RISK, SHAPINGS, CostConfig, make_batched_cost, make_cost
 from world_models.registry import get_model
 
 SAMPLING = ("random", "cem", "icem", "mppi")
 CASADI = "casadi"
 
 
-def model_from_settings(name: str, settings: str, task: Task, seed: int) -> Any:
-    """World model `name` for `task`, its config from comma-separated field=value `settings` (checked)."""
+def model_config(name: str, settings: str) -> Any:
+    """The config of world model `name` from comma-separated field=value `settings` (checked)."""
     spec = get_model(name)
-    cfg = build(spec.config_cls, split_overrides(_settings(settings), {"m": spec.config_cls})["m"], f"model {name}")
-    return spec.make(task, cfg, seed)
+    return build(spec.config_cls, split_overrides(_settings(settings), {"m": spec.config_cls})["m"], f"model {name}")
+
+
+def model_from_settings(name: str, settings: str, task: Task, seed: int) -> Any:
+    """World model `name` for `task`, its config from `settings` (model_config)."""
+    return get_model(name).make(task, model_config(name, settings), seed)
 
 
 def _settings(text: str) -> list[str]:
@@ -46,36 +50,36 @@ def _settings(text: str) -> list[str]:
     return [p for p in text.split(",") if p]
 
 
-@dataclass(frozen=True)
+@config_class
 class MPCConfig:
     """Receding-horizon planning on a world model."""
 
-    planner: str = "icem"
+    planner: Annotated[str, one_of(*SAMPLING, CASADI)] = "icem"
     """planner: random, cem, icem, mppi (sampling), or casadi (IPOPT on the mlp model's exact derivatives).
     Learned models and the simulator (mpc_oracle) plan with the same planner and settings by default"""
-    horizon: int = 10
+    horizon: Annotated[int, between(1, 1_000)] = 10
     """planning horizon in env steps"""
-    population: int = 32
+    population: Annotated[int, between(1, 100_000)] = 32
     """action sequences per planner iteration (iCEM's first; it decays over the iterations)"""
-    iterations: int = 3
+    iterations: Annotated[int, between(1, 10_000)] = 3
     """planner iterations per env step"""
-    elites: int = 8
+    elites: Annotated[int, between(1, 100_000)] = 8
     """cheapest sequences the sampling distribution is refitted to (cem, icem; mppi and random have none)"""
-    particles: int = 5
+    particles: Annotated[int, PARTICLES] = 5
     """model rollouts per sequence for a stochastic model (PETS uses 20); deterministic models use 1"""
-    shaping: str = "reach"
+    shaping: Annotated[str, one_of(*SHAPINGS)] = "reach"
     """planning cost: none (the task's reward), dense (sparse tasks also pay the goal distance), reach
     (dense, and on tasks with an object the gripper also pays its distance to the object); see
     world_models.cost. On FetchReach and the Hand tasks reach is the same as dense"""
-    risk: float = 0.0
+    risk: Annotated[float, RISK] = 0.0
     """pessimism of a stochastic model's plans: each step pays risk x the particles' spread of the
     predicted achieved goal (see world_models.cost); 0 is plain PETS"""
-    random_rollouts: int = 1
+    random_rollouts: Annotated[int, at_least(0, 10_000)] = 1
     """rollouts of every env with uniform random actions before planning starts, counted among the first
     epoch's rollouts (so every epoch holds the same env steps while random_rollouts <= rollouts_per_epoch)"""
-    rollouts_per_epoch: int = 2
+    rollouts_per_epoch: Annotated[int, between(1, 10_000)] = 2
     """rollouts of every env per epoch (2 x 2 envs x 50 steps = 200 env steps on Fetch)"""
-    action_noise: float = 0.0
+    action_noise: Annotated[float, at_least(0)] = 0.0
     """std of Gaussian noise on the planned action while exploring"""
     model_settings: str = ""
     """extra model config as comma-separated field=value, e.g. members=5,hidden=128"""
@@ -83,15 +87,10 @@ class MPCConfig:
     """extra planner config as comma-separated field=value, e.g. elites=20,alpha=0.1"""
 
     def __post_init__(self) -> None:
-        require_positive(self, "horizon", "population", "iterations", "elites", "rollouts_per_epoch")
-        if self.planner not in (*SAMPLING, CASADI):
-            raise ValueError(f"planner must be one of {', '.join((*SAMPLING, CASADI))}, not {self.planner!r}")
         CostConfig(self.particles, self.shaping, self.risk)  # the cost's own checks of its settings
-        if self.random_rollouts < 0 or self.action_noise < 0:
-            raise ValueError("random_rollouts and action_noise must be >= 0")
 
 
-@dataclass(frozen=True)
+@config_class
 class OracleMPCConfig(MPCConfig):
     """Planning on the simulator: no model to seed with random data; the same planner as the learned
     models (bench/oracle_mpc.py: 10/10 on Push and PickAndPlace with iCEM 32, 8 elites)."""

@@ -17,8 +17,7 @@ Shapes: D observation, G goal, A action, H planning horizon, M proposals.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -29,13 +28,13 @@ from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from planners.base import plan_together
 from planners.icem import ICEM, ICEMConfig
 from testbed.collect import Collector
-from testbed.config import require_positive
+from testbed.config import at_least, between, config_class, one_of
 from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
 from world_models.common import episode_transitions, part_errors
-from world_models.cost import CostConfig, make_batched_cost
+from world_models.cost import PARTICLES, SHAPINGS, CostConfig, make_batched_cost
 
 RULES = ("ddpg", "td3")
 """critics with a deterministic actor, whose value at the horizon is Q(s, pi(s))"""
@@ -43,63 +42,51 @@ TEST_POLICIES = ("plan", "actor")
 """what the deterministic policy acts with: the value-scored plans, or the HER actor alone"""
 
 
-@dataclass(frozen=True)
+@config_class
 class MPCValueConfig(OffPolicyConfig):
     """ddpg_her's settings for the actor-critic, plus the model and the planner."""
 
-    rule: str = "ddpg"
+    rule: Annotated[str, one_of(*RULES)] = "ddpg"
     """the actor-critic learning the terminal value: ddpg or td3"""
-    model: str = "ensemble"
+    model: Annotated[str, one_of("ensemble", "mlp")] = "ensemble"
     """world model planned on: ensemble (PETS) or mlp"""
     model_settings: str = "members=5,elites=3,max_epochs=25"
     """model config as comma-separated field=value"""
-    refit_every: int = 25
+    refit_every: Annotated[int, between(1, 100_000)] = 25
     """cycles between refits of the model on the whole replay (a cycle is one rollout of every env)"""
-    horizon: int = 5
+    horizon: Annotated[int, between(1, 1_000)] = 5
     """planning horizon H in env steps; the critic scores what lies beyond"""
-    population: int = 32
+    population: Annotated[int, between(1, 100_000)] = 32
     """iCEM's first population"""
-    iterations: int = 3
+    iterations: Annotated[int, between(1, 10_000)] = 3
     """iCEM iterations per plan"""
-    elites: int = 8
+    elites: Annotated[int, between(1, 100_000)] = 8
     """iCEM elites"""
-    proposals: int = 8
+    proposals: Annotated[int, between(1, 100_000)] = 8
     """actor rollouts in the model scored in every plan (one without noise)"""
-    proposal_noise: float = 0.2
+    proposal_noise: Annotated[float, at_least(0)] = 0.2
     """std of the Gaussian noise on the noisy proposals' actions"""
-    particles: int = 1
+    particles: Annotated[int, PARTICLES] = 1
     """model rollouts per sequence (a stochastic model's spread); 1 is fastest"""
-    shaping: str = "reach"
+    shaping: Annotated[str, one_of(*SHAPINGS)] = "reach"
     """the planning reward: none, dense or reach (world_models.cost.CostConfig)"""
-    value_weight: float = 1.0
+    value_weight: Annotated[float, at_least(0)] = 1.0
     """weight of the critic's value at the horizon (0: plain MPC on the shaped reward)"""
-    value_ramp: int = 0
+    value_ramp: Annotated[int, at_least(0)] = 0
     """env steps over which that weight rises linearly from 0 to value_weight (0: full weight from the start):
     an untrained critic steers plans away from the object (bench/RESULTS.md, chapter 2)"""
-    test_policy: str = "plan"
+    test_policy: Annotated[str, one_of(*TEST_POLICIES)] = "plan"
     """what the deterministic policy (test episodes, `testbed eval`, `demos collect --expert`) acts with:
     plan (MPC on the model, scored by the critic) or actor (the HER actor alone, as ddpg_her tests; the
     plans still collect the training data)"""
-    side_test: int = 10
+    side_test: Annotated[int, between(0, 100_000)] = 10
     """episodes per epoch that test the policy test_policy does not name, on reset seeds of their own (the
     main test's episodes stay the same), logged as test_success_actor or test_success_plan; 0 = none"""
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.rule not in RULES:
-            raise ValueError(f"rule must be one of {', '.join(RULES)}, got {self.rule!r}")
-        if self.model not in ("ensemble", "mlp"):
-            raise ValueError(f"model must be ensemble or mlp, got {self.model!r}")
-        require_positive(self, "refit_every", "horizon", "population", "iterations", "elites", "proposals")
-        CostConfig(self.particles, self.shaping)
-        if not self.proposal_noise >= 0 or not self.value_weight >= 0 or self.value_ramp < 0:
-            raise ValueError("proposal_noise, value_weight and value_ramp must be >= 0")
-        if self.workers != 1:
-            raise ValueError("mpc_value plans for one replay: workers must be 1")
-        if self.test_policy not in TEST_POLICIES:
-            raise ValueError(f"test_policy must be one of {', '.join(TEST_POLICIES)}, got {self.test_policy!r}")
-        if self.side_test < 0:
-            raise ValueError(f"side_test must be >= 0, got {self.side_test}")
+        CostConfig(self.particles, self.shaping)  # the cost's own checks of its settings
+        if self.workers != 1:  # narrows OffPolicyConfig's workers for this agent alone
+            raise ValueError(f"mpc_value plans for one replay: workers must be 1, got {self.workers}")
 
 
 class MPCValueAgent(OffPolicyAgent):

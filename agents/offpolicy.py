@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Iterator
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -18,10 +17,10 @@ import torch
 from agents.nets import ACTIVATIONS, INIT_NORMS, INITS, one_thread
 from agents.rules import RULES, Nets, target_min
 from testbed.collect import Collector
-from testbed.config import require_at_most, require_positive
+from testbed.config import FRACTION, STEP_SIZE, above, at_least, below, between, config_class, one_of
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
-from testbed.replay import PRIORITIES, EpisodeReplay, HerConfig, WorkerReplays
+from testbed.replay import HER_STRATEGIES, PRIORITIES, EpisodeReplay, HerConfig, WorkerReplays
 from testbed.tasks import Task
 from testbed.types import Batch, Budget, Episodes, EpochStats, Obs, Starts
 
@@ -29,132 +28,102 @@ MAX_BUFFER = 100_000_000
 """the largest replay accepted (FetchPush at 1e8 transitions holds ~14 GB)"""
 
 
-@dataclass(frozen=True)
+@config_class
 class OffPolicyConfig:
     """Hyper-parameters of DDPG/TD3/SAC with HER; defaults follow openai/baselines HER."""
 
-    her: str = "future"
+    her: Annotated[str, one_of(*HER_STRATEGIES)] = "future"
     """relabelling strategy: future, final, episode, none"""
-    her_k: float = 4.0
+    her_k: Annotated[float, at_least(0, 1_000)] = 4.0
     """relabelled goals per real goal (k=4: 80% of samples relabelled)"""
-    n_cycles: int = 0
+    n_cycles: Annotated[int, at_least(0, 100_000)] = 0
     """cycles per epoch; 0 = baselines' choice (10 on FetchReach, 50 elsewhere)"""
-    n_batches: int = 40
+    n_batches: Annotated[int, between(1, 100_000)] = 40
     """gradient steps per cycle"""
-    batch_size: int = 256
+    batch_size: Annotated[int, between(1, 1_000_000)] = 256
     """transitions per gradient step"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, between(1, MAX_BUFFER)] = 1_000_000
     """replay capacity in transitions"""
-    gamma: float = 0.0
+    gamma: Annotated[float, below(0, 1)] = 0.0
     """discount; 0 = 1 - 1/horizon"""
-    polyak: float = 0.95
+    polyak: Annotated[float, FRACTION] = 0.95
     """target <- polyak * target + (1 - polyak) * online, once per cycle (or every polyak_every updates)"""
-    polyak_every: int = 0
+    polyak_every: Annotated[int, at_least(0, 100_000)] = 0
     """move the targets after every this many updates instead of once per cycle (0: per cycle, baselines;
     1 with polyak 0.95: SB3/rl-zoo's tau 0.05 per gradient step)"""
-    lr_actor: float = 1e-3
+    lr_actor: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate of the actor"""
-    lr_critic: float = 1e-3
+    lr_critic: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate of the critic(s)"""
-    hidden: int = 256
+    hidden: Annotated[int, between(1, 16_384)] = 256
     """units per hidden layer"""
-    layers: int = 3
+    layers: Annotated[int, between(1, 64)] = 3
     """hidden layers per network"""
-    activation: str = "relu"
+    activation: Annotated[str, one_of(*ACTIVATIONS)] = "relu"
     """relu or tanh between the actor's hidden layers (critics use relu)"""
-    action_l2: float = 1.0
+    action_l2: Annotated[float, at_least(0)] = 1.0
     """penalty on the squared pre-scaled action in the actor loss (DDPG/TD3)"""
-    random_eps: float = 0.3
+    random_eps: Annotated[float, FRACTION] = 0.3
     """probability of a uniformly random action while exploring (DDPG/TD3)"""
-    noise_eps: float = 0.2
+    noise_eps: Annotated[float, at_least(0)] = 0.2
     """std of the Gaussian action noise while exploring (DDPG/TD3)"""
-    clip_obs: float = 200.0
+    clip_obs: Annotated[float, above(0)] = 200.0
     """raw observations are clipped to +-clip_obs before normalising"""
-    clip_norm: float = 5.0
+    clip_norm: Annotated[float, above(0)] = 5.0
     """normalised inputs are clipped to +-clip_norm"""
     clip_target: bool = True
     """clip TD targets to the range the rewards allow, e.g. [-1/(1-gamma), 0] for sparse tasks (DDPG/TD3;
     SAC's soft targets carry the entropy bonus, which the reward range does not bound, so they are not clipped)"""
-    policy_delay: int = 2
+    policy_delay: Annotated[int, between(1, 1_000)] = 2
     """TD3: actor and target updates every policy_delay critic steps"""
-    target_noise: float = 0.2
+    target_noise: Annotated[float, at_least(0)] = 0.2
     """TD3: std of the smoothing noise on target actions"""
-    target_noise_clip: float = 0.5
+    target_noise_clip: Annotated[float, at_least(0)] = 0.5
     """TD3: clip of that noise"""
-    init_alpha: float = 0.1
+    init_alpha: Annotated[float, above(0)] = 0.1
     """SAC: initial entropy temperature (tuned towards entropy -|A| afterwards)"""
-    n_critics: int = 0
+    n_critics: Annotated[int, between(0, 64)] = 0
     """critics: 0 = the algorithm's own (DDPG 1, TD3/SAC 2); more makes a REDQ-style ensemble (TD3/SAC)"""
-    min_over: int = 0
+    min_over: Annotated[int, between(0, 64)] = 0
     """TD3/SAC: the target takes the minimum over this many randomly drawn critics (REDQ: 2); 0 = over all"""
     critic_layernorm: bool = False
     """LayerNorm in the critics' hidden layers (REDQ/RLPD-style critics stay stable at high update ratios)"""
-    critic_warmup: int = 0
+    critic_warmup: Annotated[int, at_least(0, 1_000_000)] = 0
     """cycles at the start in which only the critic learns: after --init-from, a random critic then
     cannot undo the pretrained actor"""
-    anchor: float = 0.0
+    anchor: Annotated[float, at_least(0)] = 0.0
     """after --init-from: weight of an L2 pull of the actor's deterministic actions towards the start policy's
     (a frozen copy) on every actor update's states, falling linearly to 0 over anchor_updates actor updates,
     so the first steps of a fresh critic cannot throw the pretrained actor away; 0 = none"""
-    anchor_updates: int = 10000
+    anchor_updates: Annotated[int, between(1, 100_000_000)] = 10000
     """actor updates over which the anchor's weight falls to 0"""
     ibrl: bool = False
     """after --init-from: keep the start policy (a frozen copy) beside the actor, and both act and bootstrap
     with whichever of the two actions the critics value more (IBRL, Hu et al. 2023), so an actor that
     drifts while its critic is young cannot take the agent below its start"""
-    init_norm: str = "keep"
+    init_norm: Annotated[str, one_of(*INIT_NORMS)] = "keep"
     """after --init-from: keep (the observation and goal normalisers stay the pretrained run's, so the
     actor's inputs keep their meaning) or update (they go on tracking the new data, as from scratch: the
     inputs drift under the pretrained actor, which alone took a bc start on FetchPush from 0.55 to 0.05
     within 6,000 env steps, bench/RESULTS.md)"""
-    workers: int = 1
+    workers: Annotated[int, between(1, 64)] = 1
     """emulated openai/baselines workers: every cycle each worker collects one rollout of n_envs envs into
     its own replay, and every update draws batch_size transitions from each worker's replay (batch_size x
     workers in all), as N MPI workers averaging their gradients do; targets still move once per cycle"""
-    replay_priority: str = "uniform"
+    replay_priority: Annotated[str, one_of(*PRIORITIES)] = "uniform"
     """which episodes updates draw: uniform, or energy (energy-based prioritisation, Zhao & Tresp 2018:
     in proportion to how much the object gained potential + kinetic energy, clipped per step)"""
-    n_step: int = 1
+    n_step: Annotated[int, between(1, 1_000)] = 1
     """TD targets from n-step returns towards the (relabelled) goal, uncorrected for the exploring policy
     (multi-step HER, Yang et al. 2021); 1 = one-step targets, baselines"""
-    init: str = "torch"
+    init: Annotated[str, one_of(*INITS)] = "torch"
     """weight init: torch (PyTorch's default) or xavier (Xavier-uniform weights, zero biases, as baselines)"""
     same_params: bool = False
     """take the actor's gradient from the critic before the critic's step (baselines computes both losses
     from the same parameters); else from the critic just updated"""
-    norm_goals: str = "stored"
+    norm_goals: Annotated[str, one_of("stored", "her")] = "stored"
     """what feeds the normalisers: stored (every stored observation, every desired and achieved goal) or
     her (a HER-sampled batch of each new rollout's transitions, as baselines)"""
-
-    def __post_init__(self) -> None:
-        HerConfig(self.her, self.her_k)  # validates
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
-        require_positive(self, "n_batches", "batch_size", "buffer_size", "hidden", "layers", "policy_delay",
-                         "workers", "n_step", "anchor_updates")
-        for name, valid in (("init", INITS), ("norm_goals", ("stored", "her")), ("replay_priority", PRIORITIES),
-                            ("init_norm", INIT_NORMS)):
-            if getattr(self, name) not in valid:
-                raise ValueError(f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}")
-        if min(self.n_cycles, self.critic_warmup, self.n_critics, self.min_over, self.polyak_every) < 0:
-            raise ValueError("n_cycles, critic_warmup, n_critics, min_over and polyak_every must be >= 0")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError("gamma must be in [0, 1)")
-        if not 0.0 <= self.polyak <= 1.0:
-            raise ValueError("polyak must be in [0, 1]")
-        for name in ("random_eps",):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1]")
-        require_at_most(self, batch_size=1_000_000, hidden=16_384, layers=64, n_batches=100_000, workers=64,
-                        n_critics=64, n_step=1_000)
-        if self.buffer_size > MAX_BUFFER:
-            raise ValueError(f"buffer_size must be <= {MAX_BUFFER:,} transitions, got {self.buffer_size:,}")
-        for name in ("noise_eps", "action_l2", "target_noise", "target_noise_clip", "anchor"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("clip_obs", "clip_norm", "init_alpha", "lr_actor", "lr_critic"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 def cycles(task: Task, cfg: OffPolicyConfig) -> int:

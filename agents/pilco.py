@@ -31,60 +31,51 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 
 from planners.pilco import GPParams, PilcoModel, RBFController, augment_points, optimise_policy, prepare
 from testbed.collect import Collector
-from testbed.config import require_positive
+from testbed.config import STEP_SIZE, at_least, between, config_class, one_of
 from testbed.registry import AgentSpec
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
-from world_models.common import require_choice
 from world_models.gp import SUBSETS, GPConfig, GPRegressor
 
 
-@dataclass(frozen=True)
+@config_class
 class PilcoConfig:
     """Hyper-parameters of PILCO."""
 
-    n_basis: int = 50
+    n_basis: Annotated[int, between(1, 1_000)] = 50
     """RBF basis functions of the controller (PILCO's cart-pole: 50)"""
-    random_trials: int = 1
+    random_trials: Annotated[int, between(1, 10_000)] = 1
     """rollouts of uniformly random actions in epoch 1, before the first model is fitted"""
-    plan_horizon: int = 0
+    plan_horizon: Annotated[int, at_least(0, 1_000)] = 0
     """steps of the expected-cost rollout; 0 = the task's default (cart-pole: its 40-step horizon; FetchReach:
     15 of its 50 steps, reaching takes fewer than 10)"""
-    policy_iters: int = 100
+    policy_iters: Annotated[int, between(1, 100_000)] = 100
     """L-BFGS iterations (or Adam steps) of the policy search per trial (PILCO's code: 150 line searches;
     40 left the cart-pole swing-up in a spinning local optimum in bench/pilco_cartpole.py)"""
-    policy_optimizer: str = "lbfgs"
+    policy_optimizer: Annotated[str, one_of("lbfgs", "adam")] = "lbfgs"
     """lbfgs or adam"""
-    policy_lr: float = 0.01
+    policy_lr: Annotated[float, STEP_SIZE] = 0.01
     """Adam step size (L-BFGS uses its line search)"""
-    gp_iters: int = 100
+    gp_iters: Annotated[int, between(1, 100_000)] = 100
     """L-BFGS iterations of the GP marginal-likelihood fit"""
-    gp_max_points: int = 400
+    gp_max_points: Annotated[int, between(1, 10_000)] = 400
     """training points of the GP at most; beyond it a subset (moment matching costs N^2 per step)"""
-    gp_subset: str = "random"
+    gp_subset: Annotated[str, one_of(*SUBSETS)] = "random"
     """which gp_max_points points the GP keeps when there are more: random, or recent (the latest trials')"""
-    gp_inducing: int = 0
+    gp_inducing: Annotated[int, at_least(0, 1_000)] = 0
     """inducing points of a sparse FITC GP; 0 = exact GP on up to gp_max_points points"""
-    cost_width: float = 0.0
+    cost_width: Annotated[float, at_least(0)] = 0.0
     """sigma_c of the saturating cost; 0 = the task's default (cart-pole 0.5 m, FetchReach 0.1 m)"""
-    init_std: float = 0.0
+    init_std: Annotated[float, at_least(0)] = 0.0
     """std added to every dimension of the initial-state distribution fitted to the trials' first states;
     0 = the task's default (cart-pole 0.1; FetchReach 0.05, about the spread of its goals)"""
-
-    def __post_init__(self) -> None:
-        require_positive(self, "n_basis", "random_trials", "policy_iters", "gp_iters", "gp_max_points")
-        require_choice(self, "gp_subset", SUBSETS)
-        if self.policy_optimizer not in ("lbfgs", "adam"):
-            raise ValueError(f"policy_optimizer must be lbfgs or adam, not {self.policy_optimizer!r}")
-        if self.plan_horizon < 0 or self.gp_inducing < 0 or self.cost_width < 0 or self.init_std < 0:
-            raise ValueError("plan_horizon, gp_inducing, cost_width and init_std must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,7 @@ An epoch has n_cycles x (rollouts_per_cycle rollouts of every env + update_epoch
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Annotated, Any, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -16,70 +15,52 @@ from torch import nn
 
 from agents.nets import ACTIVATIONS, INIT_NORMS, mlp, one_thread
 from testbed.collect import Collector
-from testbed.config import require_at_most, require_positive
+from testbed.config import FRACTION, STEP_SIZE, above, at_least, between, config_class, one_of
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
 
 
-@dataclass(frozen=True)
+@config_class
 class PPOConfig:
     """Hyper-parameters of PPO."""
 
-    n_cycles: int = 0
+    n_cycles: Annotated[int, at_least(0, 100_000)] = 0
     """cycles per epoch; 0 = as many env steps per epoch as ddpg_her (2 on FetchReach, 10 elsewhere)"""
-    rollouts_per_cycle: int = 5
+    rollouts_per_cycle: Annotated[int, between(1, 10_000)] = 5
     """rollouts of every env between updates (5 x 2 envs x 50 steps = 500 steps)"""
-    update_epochs: int = 10
+    update_epochs: Annotated[int, between(1, 10_000)] = 10
     """passes over each cycle's data"""
-    minibatch: int = 100
+    minibatch: Annotated[int, between(1, 1_000_000)] = 100
     """transitions per gradient step"""
-    gamma: float = 0.98
+    gamma: Annotated[float, above(0, 1)] = 0.98
     """discount"""
-    gae_lambda: float = 0.95
+    gae_lambda: Annotated[float, FRACTION] = 0.95
     """GAE lambda"""
-    clip: float = 0.2
+    clip: Annotated[float, above(0)] = 0.2
     """clip range of the probability ratio"""
-    lr: float = 3e-4
+    lr: Annotated[float, STEP_SIZE] = 3e-4
     """Adam learning rate (policy and value)"""
-    hidden: int = 64
+    hidden: Annotated[int, between(1, 16_384)] = 64
     """units per hidden layer"""
-    layers: int = 2
+    layers: Annotated[int, between(1, 64)] = 2
     """hidden layers"""
-    vf_coef: float = 0.5
-    """weight of the value loss (> 0)"""
-    ent_coef: float = 0.0
-    """weight of the entropy bonus (>= 0)"""
-    max_grad_norm: float = 0.5
-    """gradient norm clip (> 0)"""
-    init_log_std: float = -0.5
-    """initial log std of the action noise"""
-    activation: str = "tanh"
+    vf_coef: Annotated[float, above(0)] = 0.5
+    """weight of the value loss"""
+    ent_coef: Annotated[float, at_least(0)] = 0.0
+    """weight of the entropy bonus"""
+    max_grad_norm: Annotated[float, above(0)] = 0.5
+    """gradient norm clip (a negative clip would flip every gradient)"""
+    init_log_std: Annotated[float, between(-20, 2)] = -0.5
+    """initial log std of the action noise (at most 2: a std of e^2 ~ 7 for actions in [-1, 1])"""
+    activation: Annotated[str, one_of(*ACTIVATIONS)] = "tanh"
     """tanh or relu between hidden layers"""
     squash: bool = False
     """tanh on the policy mean, as a bc network has (set by --init-from a bc run)"""
-    init_norm: str = "keep"
+    init_norm: Annotated[str, one_of(*INIT_NORMS)] = "keep"
     """after --init-from: keep (the observation and goal normalisers stay the bc run's, so the policy's
     inputs keep their meaning) or update (they go on tracking the new data, as from scratch)"""
-
-    def __post_init__(self) -> None:
-        if not -20 <= self.init_log_std <= 2:
-            raise ValueError(f"init_log_std must be in [-20, 2] (a std of at most e^2 ~ 7 for actions in [-1, 1]), "
-                             f"got {self.init_log_std}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
-        if self.init_norm not in INIT_NORMS:
-            raise ValueError(f"init_norm must be one of {', '.join(INIT_NORMS)}, got {self.init_norm!r}")
-        require_positive(self, "rollouts_per_cycle", "update_epochs", "minibatch", "hidden", "layers")
-        require_at_most(self, rollouts_per_cycle=10_000, update_epochs=10_000, minibatch=1_000_000, hidden=16_384,
-                        layers=64)
-        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.lr > 0):
-            raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, clip > 0, lr > 0")
-        if not (self.max_grad_norm > 0 and self.vf_coef > 0 and self.ent_coef >= 0 and self.n_cycles >= 0):
-            raise ValueError(f"need max_grad_norm > 0 (a negative clip flips every gradient), vf_coef > 0, "
-                             f"ent_coef >= 0 and n_cycles >= 0; got max_grad_norm={self.max_grad_norm}, "
-                             f"vf_coef={self.vf_coef}, ent_coef={self.ent_coef}, n_cycles={self.n_cycles}")
 
 
 class NetShape(Protocol):

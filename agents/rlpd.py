@@ -10,28 +10,30 @@ which a 2-core machine cannot afford).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 
 from agents.her_bc import concat, demo_replay, load_demos
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
-from testbed.replay import HerConfig
+from testbed.config import Range, config_class, one_of
+from testbed.replay import HER_STRATEGIES, HerConfig
 from testbed.tasks import Task
 from testbed.types import Batch
 
 
-@dataclass(frozen=True)
+@config_class
 class RLPDConfig(OffPolicyConfig):
     """SAC + HER settings with RLPD's critics and batch composition."""
 
     demos: str = ""
     """Minari dataset id of the prior data (required), e.g. fetch-pick-and-place/scripted-v0"""
-    demo_fraction: float = 0.5
+    demo_fraction: Annotated[float, Range(0.0, 1.0, lo_open=True, hi_open=True)] = 0.5
     """share of every batch drawn from the demos (RLPD: 0.5, symmetric sampling)"""
-    demo_her: str = "future"
+    demo_her: Annotated[str, one_of(*HER_STRATEGIES)] = "future"
     """relabelling of demo goals: future, final, episode (as her) or none"""
-    # new defaults only: OffPolicyConfig's docstrings describe these fields (field_docs reads the bases)
+    # new defaults only: OffPolicyConfig's docstrings and rules describe these fields (field_docs and declared
+    # read the bases)
     n_critics: int = 5
     min_over: int = 2
     critic_layernorm: bool = True
@@ -41,9 +43,6 @@ class RLPDConfig(OffPolicyConfig):
         super().__post_init__()
         if not self.demos:
             raise ValueError("rlpd needs a dataset: --demos ID (see `testbed demos list`)")
-        HerConfig(self.demo_her, self.her_k)
-        if not 0.0 < self.demo_fraction < 1.0:
-            raise ValueError(f"demo_fraction must be in (0, 1), got {self.demo_fraction}")
         if self.workers != 1 or self.n_step != 1:
             raise ValueError("rlpd draws its own batch composition: workers and n_step must be 1")
 

@@ -9,36 +9,31 @@ The (P, H, A) tensor handed to the cost is a buffer the planner reuses: clone it
 from __future__ import annotations
 
 from collections.abc import Callable, Generator
-from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from testbed.config import require_positive
+from testbed.config import between, config_class, one_of
 from testbed.protocols import TrajectoryCost
 
 SHIFT_FILLS = ("zero", "repeat")
 
 
-@dataclass(frozen=True)
+@config_class
 class SamplingConfig:
     """Fields shared by the sampling planners (random, cem, icem, mppi)."""
 
-    horizon: int = 15
+    horizon: Annotated[int, between(1, 1_000)] = 15
     """planning horizon H, in env steps"""
-    population: int = 500
+    population: Annotated[int, between(1, 100_000)] = 500
     """action sequences sampled per iteration"""
-    iterations: int = 5
+    iterations: Annotated[int, between(1, 10_000)] = 5
     """optimisation iterations per plan"""
-    shift_fill: str = "zero"
+    shift_fill: Annotated[str, one_of(*SHIFT_FILLS)] = "zero"
     """warm start: the step appended after shifting the last plan by one: zero (the action range's
     centre, as in PETS and iCEM) or repeat (a copy of the last step)"""
-
-    def __post_init__(self) -> None:
-        require_positive(self, "horizon", "population", "iterations")
-        if self.shift_fill not in SHIFT_FILLS:
-            raise ValueError(f"shift_fill must be one of {', '.join(SHIFT_FILLS)}, not {self.shift_fill!r}")
 
 
 def shift(seq: Tensor, fill: str) -> Tensor:
@@ -48,14 +43,6 @@ def shift(seq: Tensor, fill: str) -> Tensor:
     """
     last = seq[..., -1:, :] if fill == "repeat" else torch.zeros_like(seq[..., -1:, :])
     return torch.cat([seq[..., 1:, :], last], dim=-2)
-
-
-def require_fraction(cfg: object, name: str, *, low: float = 0.0, high: float = 1.0, closed_high: bool = True) -> None:
-    """Raise ValueError unless low <= cfg.name <= high (or < high when closed_high is False)."""
-    v = getattr(cfg, name)
-    if not (low <= v <= high) or (not closed_high and v >= high):
-        bracket = "]" if closed_high else ")"
-        raise ValueError(f"{name} must be in [{low:g}, {high:g}{bracket}, not {v}")
 
 
 def evaluate(cost: TrajectoryCost, samples: Tensor) -> Tensor:

@@ -13,13 +13,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import casadi as ca
 import numpy as np
 
 from planners.base import SHIFT_FILLS
-from testbed.config import require_positive
+from testbed.config import above, at_least, between, config_class, one_of
 
 Dynamics = Callable[[ca.MX, ca.MX], ca.MX]
 """f(x (D,), u (A,)) -> next x (D,), a casadi expression (a learned MLP, a linear model, ...)."""
@@ -32,33 +32,22 @@ SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 HESSIANS = ("exact", "limited-memory")
 
 
-@dataclass(frozen=True)
+@config_class
 class CasadiConfig:
     """IPOPT multiple-shooting MPC over a symbolic dynamics model."""
 
-    horizon: int = 10
+    horizon: Annotated[int, between(1, 1_000)] = 10
     """planning horizon H, in env steps"""
-    max_iter: int = 100
+    max_iter: Annotated[int, between(1, 1_000_000)] = 100
     """IPOPT iterations per solve; a solve that hits it counts as a failure"""
-    time_limit: float = 0.0
+    time_limit: Annotated[float, at_least(0)] = 0.0
     """IPOPT wall-clock limit per solve in seconds (max_wall_time); 0 = none"""
-    tol: float = 1e-6
+    tol: Annotated[float, above(0)] = 1e-6
     """IPOPT convergence tolerance"""
-    hessian: str = "exact"
+    hessian: Annotated[str, one_of(*HESSIANS)] = "exact"
     """exact (casadi's second derivatives) or limited-memory (L-BFGS, cheaper per iteration)"""
-    shift_fill: str = "zero"
+    shift_fill: Annotated[str, one_of(*SHIFT_FILLS)] = "zero"
     """warm start: the action appended after shifting the last plan: zero or repeat"""
-
-    def __post_init__(self) -> None:
-        require_positive(self, "horizon", "max_iter")
-        if self.time_limit < 0:
-            raise ValueError(f"time_limit must be >= 0 (0 = none), not {self.time_limit}")
-        if self.tol <= 0:
-            raise ValueError(f"tol must be > 0, not {self.tol}")
-        if self.hessian not in HESSIANS:
-            raise ValueError(f"hessian must be one of {', '.join(HESSIANS)}, not {self.hessian!r}")
-        if self.shift_fill not in SHIFT_FILLS:
-            raise ValueError(f"shift_fill must be one of {', '.join(SHIFT_FILLS)}, not {self.shift_fill!r}")
 
 
 @dataclass(frozen=True)

@@ -10,26 +10,27 @@ starts from it shifted by one step, with the std reset to init_std.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
 
-from planners.base import SamplingConfig, SamplingPlanner, evaluate, require_fraction
+from planners.base import SamplingConfig, SamplingPlanner, evaluate
+from testbed.config import above, below, between, config_class
 from testbed.protocols import TrajectoryCost
 
 _EDGE = math.erf(2.0 / math.sqrt(2.0))  # sqrt(2) erfinv(u) for u uniform in +-_EDGE: a normal truncated at +-2
 
 
-@dataclass(frozen=True)
+@config_class
 class CEMConfig(SamplingConfig):
     """CEM with PETS' defaults (population 500, 50 elites, 5 iterations, alpha 0.1)."""
 
-    elites: int = 50
-    """cheapest samples the Gaussian is refitted to, 1..population"""
-    alpha: float = 0.1
-    """smoothing: new = alpha * old + (1 - alpha) * elite statistic, for mean and std; in [0, 1)"""
-    init_std: float = 0.5
+    elites: Annotated[int, between(1, 100_000)] = 50
+    """cheapest samples the Gaussian is refitted to, at most population"""
+    alpha: Annotated[float, below(0, 1)] = 0.1
+    """smoothing: new = alpha * old + (1 - alpha) * elite statistic, for mean and std"""
+    init_std: Annotated[float, above(0)] = 0.5
     """std each plan starts from (0.5 = a quarter of the action range, as PETS)"""
     truncated: bool = True
     """cap the std by the bounds and sample a 2-std truncated normal (PETS); else a clipped Gaussian.
@@ -37,12 +38,8 @@ class CEMConfig(SamplingConfig):
     of it (measured on a quadratic: target 0.87 reached 0.78); the clipped Gaussian does not stall"""
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        if not 1 <= self.elites <= self.population:
-            raise ValueError(f"elites must be between 1 and population ({self.population}), not {self.elites}")
-        require_fraction(self, "alpha", closed_high=False)
-        if self.init_std <= 0:
-            raise ValueError(f"init_std must be > 0, not {self.init_std}")
+        if self.elites > self.population:
+            raise ValueError(f"elites must be between 1 and population ({self.population}), got {self.elites}")
 
 
 class CEM(SamplingPlanner):

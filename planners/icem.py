@@ -13,45 +13,37 @@ from __future__ import annotations
 
 import math
 from collections.abc import Generator
-from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from planners.base import SamplingConfig, SamplingPlanner, drive, require_fraction, shift
+from planners.base import SamplingConfig, SamplingPlanner, drive, shift
+from testbed.config import FRACTION, above, at_least, below, between, config_class
 from testbed.protocols import TrajectoryCost
 
 
-@dataclass(frozen=True)
+@config_class
 class ICEMConfig(SamplingConfig):
     """iCEM; defaults follow the paper's (population 500 decaying by 1.25, 10% elites kept 30%)."""
 
-    elites: int = 50
-    """cheapest samples the Gaussian is refitted to, 1..population"""
-    alpha: float = 0.1
-    """smoothing: new = alpha * old + (1 - alpha) * elite statistic, for mean and std; in [0, 1)"""
-    init_std: float = 0.5
+    elites: Annotated[int, between(1, 100_000)] = 50
+    """cheapest samples the Gaussian is refitted to, at most population"""
+    alpha: Annotated[float, below(0, 1)] = 0.1
+    """smoothing: new = alpha * old + (1 - alpha) * elite statistic, for mean and std"""
+    init_std: Annotated[float, above(0)] = 0.5
     """std each plan starts from"""
-    beta: float = 2.0
+    beta: Annotated[float, at_least(0)] = 2.0
     """exponent of the coloured noise over the horizon: 0 white, 1 pink, 2 red (smoother)"""
-    decay: float = 1.25
-    """population of iteration i: max(population / decay**i, 2 * elites); >= 1"""
-    keep_elites: float = 0.3
-    """fraction of the elites carried to the next iteration and (shifted) to the next plan; in [0, 1]"""
+    decay: Annotated[float, at_least(1)] = 1.25
+    """population of iteration i: max(population / decay**i, 2 * elites)"""
+    keep_elites: Annotated[float, FRACTION] = 0.3
+    """fraction of the elites carried to the next iteration and (shifted) to the next plan"""
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        if not 1 <= self.elites <= self.population:
-            raise ValueError(f"elites must be between 1 and population ({self.population}), not {self.elites}")
-        require_fraction(self, "alpha", closed_high=False)
-        require_fraction(self, "keep_elites")
-        if self.init_std <= 0:
-            raise ValueError(f"init_std must be > 0, not {self.init_std}")
-        if self.beta < 0:
-            raise ValueError(f"beta must be >= 0, not {self.beta}")
-        if self.decay < 1:
-            raise ValueError(f"decay must be >= 1, not {self.decay}")
+        if self.elites > self.population:
+            raise ValueError(f"elites must be between 1 and population ({self.population}), got {self.elites}")
 
 
 def coloured_scales(horizon: int, beta: float) -> tuple[Tensor, Tensor]:

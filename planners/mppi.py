@@ -8,35 +8,28 @@ average. The plan is the mean; the next plan starts from it shifted by one step.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
 
-from planners.base import SamplingConfig, SamplingPlanner, evaluate, require_fraction
+from planners.base import SamplingConfig, SamplingPlanner, evaluate
+from testbed.config import above, below, config_class
 from testbed.protocols import TrajectoryCost
 
 
-@dataclass(frozen=True)
+@config_class
 class MPPIConfig(SamplingConfig):
     """MPPI: one importance-weighted update per iteration; warm-started across env steps."""
 
     iterations: int = 1
     """weighted updates per plan (1 is the classic receding-horizon MPPI)"""
-    lam: float = 1.0
-    """temperature of the exponential weighting, in cost units; > 0"""
-    noise_std: float = 0.5
-    """std of the Gaussian perturbations of the mean; > 0"""
-    alpha: float = 0.0
-    """smoothing: mean = alpha * old mean + (1 - alpha) * weighted average; in [0, 1)"""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.lam <= 0:
-            raise ValueError(f"lam must be > 0, not {self.lam}")
-        if self.noise_std <= 0:
-            raise ValueError(f"noise_std must be > 0, not {self.noise_std}")
-        require_fraction(self, "alpha", closed_high=False)
+    lam: Annotated[float, above(0)] = 1.0
+    """temperature of the exponential weighting, in cost units"""
+    noise_std: Annotated[float, above(0)] = 0.5
+    """std of the Gaussian perturbations of the mean"""
+    alpha: Annotated[float, below(0, 1)] = 0.0
+    """smoothing: mean = alpha * old mean + (1 - alpha) * weighted average"""
 
 
 class MPPI(SamplingPlanner):

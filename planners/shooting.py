@@ -6,16 +6,15 @@ so a plan is never worse (under an unchanged cost) than the shifted last one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 
 from planners.base import SamplingConfig, SamplingPlanner, evaluate
+from testbed.config import config_class
 from testbed.protocols import TrajectoryCost
 
 
-@dataclass(frozen=True)
+@config_class
 class RandomConfig(SamplingConfig):
     """Random shooting: iterations x population uniform sequences per plan, the best one wins."""
 

@@ -67,7 +67,7 @@ def agents(
     from rich.markup import escape
 
     from testbed import settings as settings_mod
-    from testbed.config import field_docs, to_dict
+    from testbed.config import declared, field_docs, to_dict
     from testbed.loop import TrainConfig, resolve
     from testbed.registry import get_agent
 
@@ -80,12 +80,14 @@ def agents(
         values = {**to_dict(run.train_cfg), **to_dict(run.agent_cfg)}
         shipped = {o.split("=", 1)[0] for o in run.settings_applied}
     title = f"settings of {settings}" + (f" on {task} (settings={use}; * = shipped for this task)" if task else "")
-    table = Table("setting", "value" if task else "default", "what", title=f"{title} (train field=value ...)")
+    table = Table("setting", "value" if task else "default", "valid", "what", title=f"{title} (train field=value ...)")
     for cls in (TrainConfig, spec.config_cls):
-        docs = field_docs(cls)
+        docs, rules = field_docs(cls), declared(cls)
         for f in dataclasses.fields(cls):
             value = repr(values[f.name]) if task else repr(f.default)
-            table.add_row(f.name + (" *" if f.name in shipped else ""), escape(value), escape(docs.get(f.name, "")))
+            valid = str(rules[f.name]) if f.name in rules else "true, false" if isinstance(f.default, bool) else "text"
+            table.add_row(f.name + (" *" if f.name in shipped else ""), escape(value), escape(valid),
+                          escape(docs.get(f.name, "")))
     console.print(table)
     console.print(f"named sets (settings=NAME): {', '.join(settings_mod.names(spec.settings_file))}; "
                   f"default {settings_mod.DEFAULT}")

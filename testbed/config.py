@@ -1,4 +1,11 @@
-"""Frozen-dataclass configs: CLI `field=value` overrides, validation, and JSON round trips."""
+"""Frozen-dataclass configs: declared ranges, CLI `field=value` overrides, validation, and JSON round trips.
+
+A config is a `@config_class`: a frozen dataclass whose number and choice fields declare what they accept
+where they are declared, `n_batches: Annotated[int, between(1, 100_000)] = 40`, checked for every instance
+before the class's own `__post_init__` (which keeps only what relates fields to one another) and shown by
+`testbed agents --settings`. Sizes declare a ceiling: past it a run takes the machine down (memory without
+end, a segfault at 100,000 threads) before any error would say why.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +15,129 @@ import inspect
 import math
 import textwrap
 import typing
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from testbed.errors import UserError
+
+
+@dataclass(frozen=True)
+class Range:
+    """A number field's valid values: from lo to hi (None: unbounded), either end open or closed."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def holds(self, value: float) -> bool:
+        """Whether value lies inside (never for NaN or an infinity)."""
+        if not math.isfinite(value):
+            return False
+        low = self.lo is None or (value > self.lo if self.lo_open else value >= self.lo)
+        return low and (self.hi is None or (value < self.hi if self.hi_open else value <= self.hi))
+
+    def __str__(self) -> str:
+        if self.lo is not None and self.hi is not None:
+            return f"{'(' if self.lo_open else '['}{_num(self.lo)}, {_num(self.hi)}{')' if self.hi_open else ']'}"
+        if self.lo is not None:
+            return f"{'>' if self.lo_open else '>='} {_num(self.lo)}"
+        return f"{'<' if self.hi_open else '<='} {_num(self.hi)}" if self.hi is not None else "any number"
+
+
+@dataclass(frozen=True)
+class OneOf:
+    """A text field's valid values."""
+
+    options: tuple[str, ...]
+
+    def holds(self, value: str) -> bool:
+        return value in self.options
+
+    def __str__(self) -> str:
+        return ", ".join(self.options)
+
+
+Rule = Range | OneOf
+
+
+def between(lo: float, hi: float) -> Range:
+    """lo <= value <= hi."""
+    return Range(lo, hi)
+
+
+def at_least(lo: float, most: float | None = None) -> Range:
+    """lo <= value (<= most: a size's ceiling)."""
+    return Range(lo, most)
+
+
+def above(lo: float, most: float | None = None) -> Range:
+    """lo < value (<= most)."""
+    return Range(lo, most, lo_open=True)
+
+
+def below(lo: float, hi: float) -> Range:
+    """lo <= value < hi."""
+    return Range(lo, hi, hi_open=True)
+
+
+def one_of(*options: str) -> OneOf:
+    return OneOf(tuple(options))
+
+
+FRACTION = Range(0.0, 1.0)
+"""[0, 1]: a probability or a share"""
+STEP_SIZE = Range(0.0, 1.0, lo_open=True)
+"""(0, 1]: a learning rate, which every optimiser here takes"""
+
+
+def _num(x: float) -> str:
+    return f"{int(x):,}" if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+
+def declared(cls: type) -> dict[str, Rule]:
+    """The Range or OneOf each field of a dataclass declares (a subclass that only gives a field a new
+    default keeps its base's rule)."""
+    rules: dict[str, Rule] = {}
+    for klass in reversed([k for k in cls.__mro__ if dataclasses.is_dataclass(k)]):
+        for name, hint in typing.get_type_hints(klass, include_extras=True).items():
+            found = [m for m in getattr(hint, "__metadata__", ()) if isinstance(m, Range | OneOf)]
+            if found:
+                rules[name] = found[0]
+    return rules
+
+
+def check_declared(cfg: Any) -> None:
+    """ValueError naming the first field of cfg outside its declared Range or OneOf."""
+    for name, rule in declared(type(cfg)).items():
+        value = getattr(cfg, name)
+        if isinstance(rule, Range) and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise ValueError(f"{name} must be a number in {rule}, got {value!r}")
+        if isinstance(rule, OneOf) and not isinstance(value, str):
+            raise ValueError(f"{name} must be one of {rule}, got {value!r}")
+        if not rule.holds(value):
+            shown = _num(value) if isinstance(value, int | float) and math.isfinite(value) else repr(value)
+            if isinstance(rule, OneOf):
+                raise ValueError(f"{name} must be one of {rule}, got {shown}")
+            raise ValueError(f"{name} must be {'in ' if rule.lo is not None and rule.hi is not None else ''}{rule}, "
+                             f"got {shown}")
+
+
+def config_class(cls: type) -> type:
+    """@dataclass(frozen=True) whose instances check every declared rule (check_declared) before the
+    class's own __post_init__, which is left the relations between fields."""
+    inherited = getattr(cls, "__post_init__", None)
+    own: Callable[[Any], None] | None = cls.__dict__.get("__post_init__", getattr(inherited, "relations", inherited))
+
+    def __post_init__(self: Any) -> None:
+        check_declared(self)
+        if own is not None:
+            own(self)
+
+    __post_init__.relations = own  # type: ignore[attr-defined]
+    cls.__post_init__ = __post_init__  # type: ignore[attr-defined]
+    return dataclass(frozen=True)(cls)
 
 
 def _coerce(text: str, kind: Any, name: str) -> Any:
@@ -34,14 +161,9 @@ def field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
-def is_learning_rate(name: str) -> bool:
-    """lr, lr_actor, bc_lr, policy_lr, ...: a step size, which every optimiser here takes in (0, 1]."""
-    return name == "lr" or name.startswith("lr_") or name.endswith("_lr")
-
-
 def build(cls: type, values: dict[str, Any], what: str) -> Any:
-    """cls(**values), turning a validation error into a UserError that names `what`. Every float field must
-    be finite (a NaN passes every < and > check) and every learning rate (is_learning_rate) in (0, 1]."""
+    """cls(**values), turning a validation error (an unknown field, a value of the wrong type, one outside
+    its declared rule, or a relation between fields broken) into a UserError that names `what`."""
     types = field_types(cls)
     unknown = sorted(set(values) - set(types))
     if unknown:
@@ -49,10 +171,6 @@ def build(cls: type, values: dict[str, Any], what: str) -> Any:
                         f"{', '.join(types)}")
     for name, value in values.items():
         kind = typing.get_origin(types.get(name)) or types.get(name)
-        if kind is float and isinstance(value, int | float) and not math.isfinite(value):
-            raise UserError(f"bad {what} setting: {name} must be a finite number, got {value}")
-        if kind is float and is_learning_rate(name) and isinstance(value, int | float) and not 0 < value <= 1:
-            raise UserError(f"bad {what} setting: {name} is a learning rate, in (0, 1]; got {value}")
         if kind is not None and kind in (int, float, bool, str) and not isinstance(value, kind) and \
                 not (kind is float and isinstance(value, int) and not isinstance(value, bool)):
             article = "an" if kind is int else "a"
@@ -68,21 +186,6 @@ def check_seed(seed: int) -> int:
     if not 0 <= seed < 2**32:
         raise UserError(f"--seed must be in [0, 2**32), got {seed}")
     return seed
-
-
-def require_positive(cfg: Any, *names: str) -> None:
-    """Raise ValueError naming the first of cfg's integer fields `names` that is below 1."""
-    for name in names:
-        if getattr(cfg, name) < 1:
-            raise ValueError(f"{name} must be >= 1")
-
-
-def require_at_most(cfg: Any, **limits: int) -> None:
-    """Raise ValueError naming the first of cfg's fields above its limit: sizes past these take the machine
-    down (memory without end, a segfault at 100,000 threads) before any error would say why."""
-    for name, limit in limits.items():
-        if getattr(cfg, name) > limit:
-            raise ValueError(f"{name} must be <= {limit:,}, got {getattr(cfg, name):,}")
 
 
 def split_overrides(pairs: list[str], classes: dict[str, type]) -> dict[str, dict[str, Any]]:

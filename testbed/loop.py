@@ -8,7 +8,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -16,7 +16,7 @@ import torch
 from testbed import grasp, runs
 from testbed import settings as settings_mod
 from testbed.collect import Collector
-from testbed.config import build, require_at_most, split_overrides, to_dict
+from testbed.config import FRACTION, at_least, between, build, config_class, one_of, split_overrides, to_dict
 from testbed.errors import UserError
 from testbed.policy import save_policy
 from testbed.registry import AgentSpec, get_agent
@@ -25,51 +25,43 @@ from testbed.stopping import unwinding
 from testbed.tasks import Task, get_task
 from testbed.types import Budget
 
+DEVICES = ("auto", "cpu", "cuda")
 
-@dataclass(frozen=True)
+
+@config_class
 class TrainConfig:
     """Settings of the training run itself, shared by every agent."""
 
-    n_envs: int = 2
-    """envs stepped together in each rollout (baselines HER: 2 per worker); 1-1,024"""
-    n_workers: int = 1
-    """extra processes stepping envs beside the main one (0: all in this process); 0-64"""
-    n_test: int = 10
-    """test episodes with the deterministic policy at every test; 1-100,000"""
-    torch_threads: int = 1
+    n_envs: Annotated[int, between(1, 1_024)] = 2
+    """envs stepped together in each rollout (baselines HER: 2 per worker)"""
+    n_workers: Annotated[int, between(0, 64)] = 1
+    """extra processes stepping envs beside the main one (0: all in this process)"""
+    n_test: Annotated[int, between(1, 100_000)] = 10
+    """test episodes with the deterministic policy at every test"""
+    torch_threads: Annotated[int, between(0, 256)] = 1
     """torch intra-op threads (0 = one per core). One is the default: with two, updates on 2 cores are only
     ~15% faster, and any other busy process makes OpenMP's spinning threads up to 10x slower"""
 
-    device: str = "auto"
+    device: Annotated[str, one_of(*DEVICES)] = "auto"
     """where the agent's networks and updates run: cpu, cuda, or auto (cuda when present and the agent
     can use it). Replay sampling and envs stay on the CPU"""
-    grasp_starts: float = 0.0
+    grasp_starts: Annotated[float, FRACTION] = 0.0
     """fraction of training episodes that start with the object held in the closed gripper (PickAndPlace
     only; the HER paper's aid for lifting, testbed/grasp.py); test episodes always start from plain resets"""
     tensorboard: bool = False
     """also write every metrics.csv column as TensorBoard scalars (x: env steps) into run_dir/tb, grouped
     test/, train/, loss/, time/, with the resolved config as hparams (pip install -e ".[tensorboard]");
     `tensorboard --logdir runs/` then shows runs side by side"""
-    video_every: int = 0
+    video_every: Annotated[int, at_least(0, 1_000_000)] = 0
     """every this many tests, a clip of the first two test episodes scored there (replayed from their reset
     seeds and actions) into run_dir/videos/ (and TensorBoard when on); 0: none. Needs MUJOCO_GL=egl or osmesa"""
 
     def __post_init__(self) -> None:
-        if self.n_envs < 1 or self.n_test < 1 or self.n_workers < 0 or self.torch_threads < 0 or self.video_every < 0:
-            raise ValueError("n_envs and n_test must be >= 1, n_workers, torch_threads and video_every >= 0")
-        require_at_most(self, n_envs=1024, n_workers=64, n_test=100_000, torch_threads=256)
-        if not 0.0 <= self.grasp_starts <= 1.0:
-            raise ValueError(f"grasp_starts is a fraction of training episodes in [0, 1], got {self.grasp_starts}")
-        if self.device not in DEVICES:
-            raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if self.tensorboard and importlib.util.find_spec("tensorboard") is None:
             raise ValueError('tensorboard=true needs the tensorboard package: pip install -e ".[tensorboard]"')
         if self.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("device=cuda but this machine has no CUDA device (torch.cuda.is_available() is "
                              "False); use device=cpu or device=auto")
-
-
-DEVICES = ("auto", "cpu", "cuda")
 
 
 def movable(run: Run, agent: Any) -> bool:
@@ -235,9 +227,9 @@ def check_memory(run: Run, available: int | None = None) -> None:
     need = run.spec.memory(run.task, run.agent_cfg, run.train_cfg.n_envs)
     available = available if available is not None else available_memory()
     if available is not None and need > available:
-        raise UserError(f"this run would hold about {need / 2**30:,.1f} GiB (its replay of buffer_size "
-                        f"transitions per worker, and its networks) and the machine has {available / 2**30:,.1f} "
-                        "GiB available; lower buffer_size (or workers, hidden)")
+        raise UserError(f"this run would hold about {need / 2**30:,.1f} GiB (replays, networks, batches; "
+                        f"agents/memory.py) and the machine has {available / 2**30:,.1f} GiB available; lower "
+                        "buffer_size (or workers, hidden, layers, the batch and population sizes)")
 
 
 def available_memory() -> int | None:

@@ -27,20 +27,6 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {"silu": nn.SiLU, "relu": nn.ReLU, "ta
 """Hidden-layer activations by name (silu is PETS' swish)."""
 
 
-def require_choice(cfg: object, name: str, valid: tuple[str, ...] | list[str]) -> None:
-    """Raise ValueError unless cfg.name is one of `valid`."""
-    value = getattr(cfg, name)
-    if value not in valid:
-        raise ValueError(f"{name} must be one of {', '.join(valid)}, not {value!r}")
-
-
-def require_fraction(cfg: object, name: str) -> None:
-    """Raise ValueError unless 0 <= cfg.name < 1."""
-    value = getattr(cfg, name)
-    if not 0.0 <= value < 1.0:
-        raise ValueError(f"{name} must be in [0, 1), not {value}")
-
-
 def transition_arrays(data: Transitions, obs_dim: int, act_dim: int) -> tuple[Tensor, Tensor]:
     """Checked float32 tensors: inputs x = (obs, clipped action) (N, D+A), targets y = next - obs (N, D)."""
     obs, action, nxt = (np.asarray(a, np.float64) for a in data[:3])

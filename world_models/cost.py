@@ -11,14 +11,13 @@ from __future__ import annotations
 import functools
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from testbed.config import require_positive
+from testbed.config import at_least, between, config_class, one_of
 from testbed.protocols import TrajectoryCost, WorldModel
 from testbed.tasks import Task, make_gym_env
 from world_models import reward as R
@@ -26,15 +25,19 @@ from world_models.common import model_device
 from world_models.rollout import rollout
 
 SHAPINGS = ("none", "dense", "reach")
+PARTICLES = between(1, 1_000)
+"""model rollouts per action sequence: every one of them goes through the model"""
+RISK = at_least(0)
+"""the pessimism weight on the particles' spread"""
 
 
-@dataclass(frozen=True)
+@config_class
 class CostConfig:
     """How the planning cost scores predicted trajectories."""
 
-    particles: int = 20
+    particles: Annotated[int, PARTICLES] = 20
     """model rollouts per action sequence (PETS: 20); deterministic models need 1"""
-    shaping: str = "reach"
+    shaping: Annotated[str, one_of(*SHAPINGS)] = "reach"
     """none: the task's own reward; dense: on a sparse task, also subtract the goal distance every
     step (Fetch: the Euclidean distance, Hand: 10 * position + rotation distance), so planners get
     a signal before any sample reaches the goal; a dense task is unchanged; reach: dense, and on the
@@ -42,17 +45,10 @@ class CostConfig:
     it should be (see reach_target) every step, so the planner goes to the object before any
     sampled sequence has moved it"""
 
-    risk: float = 0.0
+    risk: Annotated[float, RISK] = 0.0
     """pessimism: every step also pays risk x the spread (std over a sequence's particles, in metres)
     of the predicted achieved goal, so plans keep away from where the ensemble's members disagree;
     0 is plain PETS"""
-
-    def __post_init__(self) -> None:
-        require_positive(self, "particles")
-        if self.risk < 0:
-            raise ValueError(f"risk must be >= 0, not {self.risk}")
-        if self.shaping not in SHAPINGS:
-            raise ValueError(f"shaping must be one of {', '.join(SHAPINGS)}, not {self.shaping!r}")
 
 
 CLEARANCE = 0.01

@@ -16,15 +16,14 @@ from __future__ import annotations
 import functools
 import math
 import sys
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from testbed.config import require_positive
+from testbed.config import STEP_SIZE, above, at_least, below, between, config_class, one_of
 from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
 from world_models.common import (
@@ -32,9 +31,7 @@ from world_models.common import (
     achieved_of,
     gripper_of,
     model_inputs,
-    require_choice,
     require_fitted,
-    require_fraction,
     split_data,
     step_grad,
     transition_arrays,
@@ -67,68 +64,58 @@ def native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     return any(flag in words for flag in BF16_FLAGS)
 
 
-@dataclass(frozen=True)
+@config_class
 class EnsembleConfig:
     """Hyper-parameters of the probabilistic ensemble; defaults follow PETS (swish, Adam 1e-3, 5 elites)."""
 
-    members: int = 7
+    members: Annotated[int, between(1, 64)] = 7
     """ensemble members E, trained together in one batched forward"""
-    elites: int = 5
-    """members used for prediction: the best by validation MSE, 1..members"""
-    hidden: int = 200
+    elites: Annotated[int, between(1, 64)] = 5
+    """members used for prediction: the best by validation MSE, at most members"""
+    hidden: Annotated[int, between(1, 4_096)] = 200
     """units per hidden layer"""
-    layers: int = 3
+    layers: Annotated[int, between(1, 64)] = 3
     """hidden layers"""
-    activation: str = "silu"
+    activation: Annotated[str, one_of(*_ACT)] = "silu"
     """hidden activation: silu (swish), relu or tanh"""
-    propagation: str = "ts1"
+    propagation: Annotated[str, one_of(*PROPAGATIONS)] = "ts1"
     """how particles use the elites: ts1, tsinf or mean (see the module docstring)"""
-    lr: float = 1e-3
+    lr: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate"""
-    weight_decay: float = 5e-5
+    weight_decay: Annotated[float, at_least(0)] = 5e-5
     """L2 penalty on the weights, added to the loss (PETS uses 2.5e-5..1e-4 per layer)"""
-    logvar_penalty: float = 0.01
+    logvar_penalty: Annotated[float, at_least(0)] = 0.01
     """weight of (sum max_logvar - sum min_logvar) in the loss, keeping the soft bounds tight"""
-    batch_size: int = 256
+    batch_size: Annotated[int, between(1, 1_000_000)] = 256
     """transitions per member per gradient step"""
-    max_epochs: int = 200
+    max_epochs: Annotated[int, between(1, 100_000)] = 200
     """upper bound on passes over the training split per fit"""
-    max_updates: int = 0
+    max_updates: Annotated[int, at_least(0, 100_000_000)] = 0
     """if > 0, a fit also stops after the whole epochs that hold this many gradient steps (at least one
     epoch): on a growing replay, warm-started refits then cost the same however much data there is;
     0 = epochs only"""
-    patience: int = 10
+    patience: Annotated[int, between(1, 100_000)] = 10
     """stop after this many epochs in which no member improved its validation MSE by 1%"""
-    val_fraction: float = 0.1
-    """share of the transitions held out for validation, elites and early stopping, in [0, 1)"""
+    val_fraction: Annotated[float, below(0, 1)] = 0.1
+    """share of the transitions held out for validation, elites and early stopping"""
     bootstrap: bool = True
     """each member trains on its own resample (with replacement) of the training split"""
-    min_std: float = 1e-4
+    min_std: Annotated[float, above(0)] = 1e-4
     """floor of the per-feature std used to standardise the deltas"""
-    min_input_std: float = 1e-2
+    min_input_std: Annotated[float, above(0)] = 1e-2
     """floor of the per-feature std used to standardise the inputs (see MLPConfig.min_input_std)"""
     warm_start: bool = True
     """a later fit continues from the current weights, carried over exactly to the refitted standardisers;
     else it restarts"""
-    plan_dtype: str = "float32"
+    plan_dtype: Annotated[str, one_of(*PLAN_DTYPES)] = "float32"
     """dtype of the hidden and output layers in no-grad prediction (planning): float32, or bfloat16, which
     runs ~1.5x faster at PETS size on CPUs with AMX/AVX512-BF16 at ~0.5% relative error in the predicted
     delta (the mpc agents refuse it on CPUs without them); the first layer (raw inputs, folded
     standardisation) and the propagated state stay float32"""
 
     def __post_init__(self) -> None:
-        require_positive(self, "members", "elites", "hidden", "layers", "batch_size", "max_epochs", "patience")
         if self.elites > self.members:
-            raise ValueError(f"elites must be <= members ({self.members}), not {self.elites}")
-        require_choice(self, "activation", list(_ACT))
-        require_choice(self, "propagation", PROPAGATIONS)
-        require_choice(self, "plan_dtype", list(PLAN_DTYPES))
-        require_fraction(self, "val_fraction")
-        if self.max_updates < 0:
-            raise ValueError(f"max_updates must be >= 0 (0 = no cap), not {self.max_updates}")
-        if self.lr <= 0 or self.min_std <= 0 or self.min_input_std <= 0 or self.weight_decay < 0 \
-                or self.logvar_penalty < 0:
-            raise ValueError("lr, min_std and min_input_std must be > 0; weight_decay and logvar_penalty >= 0")
+            raise ValueError(f"elites must be <= members ({self.members}), got {self.elites}")
 
 
 class EnsembleNet(nn.Module):

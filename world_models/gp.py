@@ -17,17 +17,16 @@ quantity is in data units, float64, and is what PILCO's moment matching reads:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from testbed.config import require_positive
+from testbed.config import STEP_SIZE, above, at_least, below, between, config_class, one_of
 from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
-from world_models.common import achieved_of, model_inputs, require_choice, require_fitted, require_fraction, split
+from world_models.common import achieved_of, model_inputs, require_fitted, split
 
 OPTIMIZERS = ("lbfgs", "adam")
 STEP_MODES = ("mean", "sample")
@@ -35,52 +34,46 @@ SUBSETS = ("random", "recent")
 _LOG2PI = math.log(2.0 * math.pi)
 
 
-@dataclass(frozen=True)
+@config_class
 class GPConfig:
     """Hyper-parameters of the GP regression and of its use as a dynamics model."""
 
-    inducing: int = 0
+    inducing: Annotated[int, at_least(0, 10_000)] = 0
     """M inducing inputs of the sparse FITC variant; 0 = exact GP"""
     optimize_inducing: bool = True
     """FITC: optimise the inducing inputs with the hyper-parameters (else keep the drawn data points)"""
-    max_points: int = 500
+    max_points: Annotated[int, between(1, 10_000)] = 500
     """training points used at most (a subset beyond, see `subset`; the exact GP costs N^3 per iteration)"""
-    subset: str = "random"
+    subset: Annotated[str, one_of(*SUBSETS)] = "random"
     """which max_points points are kept when there are more: random, or recent (the last rows: data given
     in the order of collection keep the latest trials, where the current controller's states lie)"""
-    optimizer: str = "lbfgs"
+    optimizer: Annotated[str, one_of(*OPTIMIZERS)] = "lbfgs"
     """marginal-likelihood optimiser: lbfgs (strong Wolfe line search) or adam"""
-    iters: int = 100
+    iters: Annotated[int, between(1, 100_000)] = 100
     """optimiser iterations (L-BFGS iterations or Adam steps)"""
-    lr: float = 0.05
+    lr: Annotated[float, STEP_SIZE] = 0.05
     """Adam learning rate (L-BFGS uses its line search)"""
-    noise_floor: float = 1e-6
-    """lower bound of the noise variance, as a fraction of each output's variance"""
-    init_noise: float = 0.01
+    noise_floor: Annotated[float, above(0)] = 1e-6
+    """lower bound of the noise variance, as a fraction of each output's variance; below init_noise"""
+    init_noise: Annotated[float, above(0)] = 0.01
     """initial noise variance, as a fraction of each output's variance"""
-    max_snr: float = 500.0
+    max_snr: Annotated[float, at_least(0)] = 500.0
     """soft cap on signal std / noise std (PILCO's hyper-parameter curb), which bounds the condition
-    number of K + noise I and keeps iK usable; 0 = no cap"""
-    max_lengthscale: float = 100.0
-    """soft cap on the lengthscales, in multiples of each input's std (PILCO's curb); 0 = no cap"""
-    val_fraction: float = 0.1
-    """share of the points held out to report validation figures (added back afterwards), in [0, 1)"""
-    step_mode: str = "mean"
+    number of K + noise I and keeps iK usable; 0 = no cap, else > 1"""
+    max_lengthscale: Annotated[float, at_least(0)] = 100.0
+    """soft cap on the lengthscales, in multiples of each input's std (PILCO's curb); 0 = no cap, else > 1"""
+    val_fraction: Annotated[float, below(0, 1)] = 0.1
+    """share of the points held out to report validation figures (added back afterwards)"""
+    step_mode: Annotated[str, one_of(*STEP_MODES)] = "mean"
     """as a dynamics model, step returns the predictive mean, or a sample of the predictive Gaussian
     (latent variance plus noise variance) drawn from the generator"""
 
     def __post_init__(self) -> None:
-        require_positive(self, "max_points", "iters")
-        if self.inducing < 0:
-            raise ValueError(f"inducing must be >= 0 (0 = exact GP), not {self.inducing}")
-        require_choice(self, "optimizer", OPTIMIZERS)
-        require_choice(self, "step_mode", STEP_MODES)
-        require_choice(self, "subset", SUBSETS)
-        require_fraction(self, "val_fraction")
-        if self.lr <= 0 or not 0 < self.noise_floor < self.init_noise:
-            raise ValueError("lr must be > 0 and 0 < noise_floor < init_noise")
-        if not (self.max_snr == 0 or self.max_snr > 1) or not (self.max_lengthscale == 0 or self.max_lengthscale > 1):
-            raise ValueError("max_snr and max_lengthscale must be 0 (no cap) or > 1")
+        if not self.noise_floor < self.init_noise:
+            raise ValueError(f"noise_floor must be below init_noise ({self.init_noise:g}), got {self.noise_floor:g}")
+        for name in ("max_snr", "max_lengthscale"):  # a Range cannot say "0 or > 1"
+            if 0 < getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be 0 (no cap) or > 1, got {getattr(self, name):g}")
 
 
 def rbf(a: Tensor, b: Tensor, lengthscales: Tensor, signal_var: Tensor) -> Tensor:

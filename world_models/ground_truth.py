@@ -26,8 +26,7 @@ from __future__ import annotations
 
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import mujoco
 import numpy as np
@@ -35,7 +34,7 @@ import torch
 from torch import Tensor
 
 from testbed.collect import STATE_SPEC
-from testbed.config import require_positive
+from testbed.config import between, config_class
 from testbed.errors import UserError
 from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task, make_gym_env
@@ -44,17 +43,14 @@ from world_models.common import require_gripper
 _QUAT_DELTA = np.array([1.0, 0.0, 1.0, 0.0])  # fetch_env._set_action's fixed rotation, added to the quat
 
 
-@dataclass(frozen=True)
+@config_class
 class MujocoModelConfig:
     """Settings of the ground-truth simulator model."""
 
-    nthread: int = 2
+    nthread: Annotated[int, between(1, 256)] = 2
     """threads stepping a batch in parallel (each with its own scratch MjData)"""
-    chunks_per_thread: int = 4
+    chunks_per_thread: Annotated[int, between(1, 1_000)] = 4
     """a batch is cut into nthread * chunks_per_thread pieces so uneven contact costs balance out"""
-
-    def __post_init__(self) -> None:
-        require_positive(self, "nthread", "chunks_per_thread")
 
 
 def state_of(env: Any) -> np.ndarray:

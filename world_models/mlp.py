@@ -9,14 +9,13 @@ Shapes: B batch, D observation, A action.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from testbed.config import require_positive
+from testbed.config import STEP_SIZE, above, at_least, below, between, config_class, one_of
 from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
 from world_models.common import (
@@ -25,9 +24,7 @@ from world_models.common import (
     achieved_of,
     gripper_of,
     model_inputs,
-    require_choice,
     require_fitted,
-    require_fraction,
     split_data,
     step_grad,
     transition_arrays,
@@ -35,44 +32,37 @@ from world_models.common import (
 from world_models.normalize import Standardizer, carry_over
 
 
-@dataclass(frozen=True)
+@config_class
 class MLPConfig:
     """Hyper-parameters of the deterministic MLP model."""
 
-    hidden: int = 200
+    hidden: Annotated[int, between(1, 16_384)] = 200
     """units per hidden layer"""
-    layers: int = 3
+    layers: Annotated[int, between(1, 64)] = 3
     """hidden layers"""
-    activation: str = "silu"
+    activation: Annotated[str, one_of(*ACTIVATIONS)] = "silu"
     """hidden activation: silu (swish, as PETS), relu or tanh"""
-    lr: float = 1e-3
+    lr: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate"""
-    weight_decay: float = 1e-5
+    weight_decay: Annotated[float, at_least(0)] = 1e-5
     """Adam L2 weight decay"""
-    batch_size: int = 256
+    batch_size: Annotated[int, between(1, 1_000_000)] = 256
     """transitions per gradient step"""
-    max_epochs: int = 200
+    max_epochs: Annotated[int, between(1, 100_000)] = 200
     """upper bound on passes over the training split per fit"""
-    patience: int = 10
+    patience: Annotated[int, between(1, 100_000)] = 10
     """stop after this many epochs without a better validation loss"""
-    val_fraction: float = 0.1
-    """share of the transitions held out for validation and early stopping, in [0, 1)"""
-    min_std: float = 1e-4
+    val_fraction: Annotated[float, below(0, 1)] = 0.1
+    """share of the transitions held out for validation and early stopping"""
+    min_std: Annotated[float, above(0)] = 1e-4
     """floor of the per-feature std used to standardise the deltas"""
-    min_input_std: float = 1e-2
+    min_input_std: Annotated[float, above(0)] = 1e-2
     """floor of the per-feature std used to standardise the inputs (metres, radians, scaled velocities):
     a near-constant input (block height, rotation, finger opening on random Push data) is not blown up,
     so a millimetre's drift in an open-loop rollout stays a small input"""
     warm_start: bool = True
     """a later fit continues from the current weights, carried over exactly to the refitted standardisers;
     else it restarts"""
-
-    def __post_init__(self) -> None:
-        require_positive(self, "hidden", "layers", "batch_size", "max_epochs", "patience")
-        require_choice(self, "activation", list(ACTIVATIONS))
-        require_fraction(self, "val_fraction")
-        if self.lr <= 0 or self.min_std <= 0 or self.min_input_std <= 0 or self.weight_decay < 0:
-            raise ValueError("lr, min_std and min_input_std must be > 0 and weight_decay >= 0")
 
 
 def build_net(inp: int, out: int, cfg: MLPConfig, generator: torch.Generator) -> nn.Sequential:

@@ -86,7 +86,8 @@ def test_mpc_value_tests_with_the_actor_alone_when_asked(tmp_path):
 
 
 def test_mpc_value_refuses_what_it_cannot_plan_with(tmp_path):
-    for bad, needle in ((["rule=sac"], "rule must be one of ddpg, td3"), (["model=gp"], "ensemble or mlp"),
+    for bad, needle in ((["rule=sac"], "rule must be one of ddpg, td3"),
+                        (["model=gp"], "model must be one of ensemble, mlp"),
                         (["workers=2"], "workers must be 1"), (["proposals=0"], "proposals"),
                         (["test_policy=critic"], "test_policy must be one of plan, actor"),
                         (["side_test=-1"], "side_test")):

@@ -136,8 +136,11 @@ def test_a_config_json_of_any_wrong_shape_is_named(tmp_path, key, value, said):
 
 
 @pytest.mark.parametrize("agent, setting, said", [
-    ("ppo", "init_log_std=1e9", "init_log_std must be in [-20, 2]"), ("pilco", "policy_lr=-1", "learning rate"),
-    ("dapg", "bc_lr=2", "learning rate"), ("ddpgfd", "beta=3", "are in [0, 1]"), ("ddpgfd", "alpha=-1", "in [0, 1]"),
+    ("ppo", "init_log_std=1e9", "init_log_std must be in [-20, 2]"),
+    ("pilco", "policy_lr=-1", "policy_lr must be in (0, 1], got -1"),
+    ("dapg", "bc_lr=2", "bc_lr must be in (0, 1], got 2"),
+    ("ddpgfd", "beta=3", "beta must be in [0, 1], got 3"),
+    ("ddpgfd", "alpha=-1", "alpha must be in [0, 1], got -1"),
 ])
 def test_the_field_walks_findings_are_refused(agent, setting, said, tmp_path):
     """Values the walk over every agent's numeric fields found accepted (bench/RESULTS.md, chapter 5)."""

@@ -449,7 +449,7 @@ def test_stepping_before_fit_is_a_clear_error(make):
                                             (EnsembleConfig, "batch_size"), (GPConfig, "iters"),
                                             (MujocoModelConfig, "nthread"), (CostConfig, "particles")])
 def test_config_numbers_below_one_are_refused(cfg_cls, field):
-    with pytest.raises(ValueError, match=f"{field} must be >= 1"):
+    with pytest.raises(ValueError, match=rf"{field} must be in \[1, [\d,]+\], got 0"):
         cfg_cls(**{field: 0})
 
 
@@ -481,7 +481,7 @@ def test_model_check_cli_writes_the_table_and_refuses_bad_input(tmp_path):
     base = dict(ctx=SimpleNamespace(args=[]), task="FetchReach", model="mlp", episodes=2, test_episodes=1, horizon=3,
                 out=tmp_path / "new", seed=0, settings=[])
     for change, message in [({"model": "pets"}, "unknown model 'pets'; valid models: mlp, ensemble, gp, mujoco"),
-                            ({"settings": ["hidden=0"]}, "bad mlp setting: hidden must be >= 1"),
+                            ({"settings": ["hidden=0"]}, r"bad mlp setting: hidden must be in \[1, 16,384\], got 0"),
                             ({"settings": ["depth=3"]}, "unknown setting 'depth'"),
                             ({"horizon": 0}, "--horizon must be >= 1"), ({"horizon": 51}, "--horizon must be <= "),
                             ({"task": "FetchPoke"}, "unknown task 'FetchPoke'"), ({"out": out}, "already exists")]:

@@ -1,0 +1,98 @@
+"""What each agent will hold in memory, estimated from its config before anything is built.
+
+testbed.loop.check_memory compares an estimate with the machine's available memory and refuses a run that
+would not fit in one line, instead of a run that allocates until the kernel kills it. Each estimate counts
+what grows with the settings: networks while they train (the weight, its gradient and Adam's two moments),
+the activations of one batch, replays and rollouts, a world model and the batch a planner scores at once.
+Estimates are upper bounds within a factor of about two; fixed costs (torch, MuJoCo, the envs) are not in.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from agents.mpc import model_config
+from agents.offpolicy import memory_bytes as offpolicy_bytes
+from testbed.tasks import Task
+
+F32 = 4
+"""bytes of a float32"""
+TRAINED = 4
+"""copies of each trained weight: itself, its gradient and Adam's two moments"""
+
+
+def mlp_weights(inp: int, out: int, hidden: int, layers: int) -> int:
+    """Weights and biases of an MLP inp -> layers x hidden -> out."""
+    return (inp + 1) * hidden + (layers - 1) * (hidden + 1) * hidden + (hidden + 1) * out
+
+
+def trained(weights: int) -> int:
+    return F32 * TRAINED * weights
+
+
+def activations(batch: int, hidden: int, layers: int) -> int:
+    """A batch's hidden activations kept for the backward pass, and their gradients."""
+    return F32 * 2 * batch * hidden * layers
+
+
+def ppo(task: Task, cfg: Any, n_envs: int) -> int:
+    """Actor and critic; one cycle's rollouts (inputs, actions, returns); a minibatch through both nets."""
+    inp = task.obs_dim + task.goal_dim
+    nets = mlp_weights(inp, task.act_dim, cfg.hidden, cfg.layers) + mlp_weights(inp, 1, cfg.hidden, cfg.layers)
+    steps = n_envs * cfg.rollouts_per_cycle * task.horizon
+    return trained(nets) + F32 * steps * (inp + task.act_dim + 8) + 2 * activations(cfg.minibatch, cfg.hidden,
+                                                                                    cfg.layers)
+
+
+def dapg(task: Task, cfg: Any, n_envs: int) -> int:
+    """Policy and value nets; an iteration's rollouts, whose whole batch goes through the policy at once (the
+    natural gradient's Fisher products); the bc and value-fit batches."""
+    inp = task.obs_dim + task.goal_dim
+    nets = mlp_weights(inp, task.act_dim, cfg.hidden, cfg.layers) + mlp_weights(inp, 1, cfg.hidden, cfg.layers)
+    steps = n_envs * cfg.rollouts * task.horizon
+    batches = activations(steps + max(cfg.bc_batch, cfg.vf_batch), cfg.hidden, cfg.layers)
+    return trained(nets) + F32 * steps * (inp + task.act_dim + 8) + 2 * batches
+
+
+def bc(task: Task, cfg: Any, n_envs: int) -> int:
+    """The policy and one batch through it (the demos themselves are small beside them)."""
+    inp = task.obs_dim + task.goal_dim
+    return trained(mlp_weights(inp, 2 * task.act_dim, cfg.hidden, cfg.layers)) + \
+        activations(cfg.batch_size, cfg.hidden, cfg.layers)
+
+
+def world_model(model: str, settings: str, task: Task) -> int:
+    """A learned model's members while they fit, and a fitting batch through them (mujoco: nothing learned)."""
+    if model == "mujoco":
+        return 0
+    m = model_config(model, settings)
+    members = getattr(m, "members", 1)
+    inp, out = task.obs_dim + task.act_dim, 2 * task.obs_dim
+    return members * (trained(mlp_weights(inp, out, m.hidden, m.layers)) + activations(m.batch_size, m.hidden,
+                                                                                        m.layers))
+
+
+def planning(task: Task, n_envs: int, population: int, particles: int, horizon: int, hidden: int) -> int:
+    """The batch all envs' planners score in one model step (population x particles rollouts per env): the
+    sequences, the rolled-out states and one hidden layer's activations at a time."""
+    batch = n_envs * population * particles
+    return F32 * batch * (horizon * task.act_dim + 4 * task.obs_dim + 2 * hidden)
+
+
+def mpc(model: str):
+    """The estimate for an mpc agent planning on `model` (mlp, ensemble, mujoco)."""
+
+    def estimate(task: Task, cfg: Any, n_envs: int) -> int:
+        hidden = 0 if model == "mujoco" else model_config(model, cfg.model_settings).hidden
+        particles = cfg.particles if model == "ensemble" else 1
+        return world_model(model, cfg.model_settings, task) + planning(task, n_envs, cfg.population, particles,
+                                                                         cfg.horizon, hidden)
+
+    return estimate
+
+
+def mpc_value(task: Task, cfg: Any, n_envs: int) -> int:
+    """The off-policy learner's replay and nets, the world model, and plans over population + proposals."""
+    hidden = model_config(cfg.model, cfg.model_settings).hidden
+    return offpolicy_bytes(task, cfg, n_envs) + world_model(cfg.model, cfg.model_settings, task) + \
+        planning(task, n_envs, cfg.population + cfg.proposals, cfg.particles, cfg.horizon, hidden)
