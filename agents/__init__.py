@@ -8,7 +8,7 @@ from agents.bc import BCAgent, BCConfig
 from agents.dapg import DAPGAgent, DAPGConfig
 from agents.ddpgfd import DDPGfDAgent, DDPGfDConfig
 from agents.her_bc import HerBCAgent, HerBCConfig
-from agents.mpc import MPCAgent, MPCConfig, OracleMPCConfig
+from agents.mpc import MLPMPCConfig, MPCAgent, MPCConfig, OracleMPCConfig
 from agents.mpc_value import MPCValueAgent, MPCValueConfig
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from agents.pilco import PILCO_SPEC
@@ -24,10 +24,6 @@ class PlainReplayConfig(OffPolicyConfig):
 
     her: str = "none"
     """relabelling strategy: future, final, episode, none"""
-
-
-def _mpc(model: str):
-    return lambda task, cfg, seed: MPCAgent(task, cfg, model, seed)
 
 
 def _offpolicy(rule: str):
@@ -51,14 +47,14 @@ for _spec in [
               "a random pair), one update per env step (Ball et al. 2023; --demos ID)", RLPDConfig,
               lambda task, cfg, seed: RLPDAgent(task, cfg, seed)),
     AgentSpec("mpc_mlp", "model-based", "MPC (iCEM) on a deterministic MLP dynamics model, refitted every epoch",
-              MPCConfig, _mpc("mlp")),
+              MLPMPCConfig, MPCAgent),
     AgentSpec("mpc_ensemble", "model-based", "PETS: MPC (iCEM) on a probabilistic ensemble with trajectory sampling",
-              MPCConfig, _mpc("ensemble")),
+              MPCConfig, MPCAgent),
     AgentSpec("mpc_value", "model-based", "MPC (iCEM) on a learned ensemble, plans scored by reward + a HER critic's "
               "value at the horizon, warm-started by the actor (TD-MPC/LOOP style)", MPCValueConfig,
               lambda task, cfg, seed: MPCValueAgent(task, cfg, seed)),
     AgentSpec("mpc_oracle", "model-based", "MPC (iCEM) on the MuJoCo simulator itself: the upper bound of planning",
-              OracleMPCConfig, _mpc("mujoco"), needs_states=True),
+              OracleMPCConfig, MPCAgent, needs_states=True),
 ]:
     register_agent(_spec)
 register_agent(PILCO_SPEC)
@@ -76,7 +72,7 @@ for _name, _steps in EPOCH_STEPS.items():
 MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd"),
                           offpolicy.memory_bytes),
           "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
-          "mpc_mlp": memory.mpc("mlp"), "mpc_ensemble": memory.mpc("ensemble"), "mpc_oracle": memory.mpc("mujoco")}
+          **dict.fromkeys(("mpc_mlp", "mpc_ensemble", "mpc_oracle"), memory.mpc)}
 """what each agent holds once built and full, checked before a run starts (pilco's GP: not estimated)"""
 for _name, _memory in MEMORY.items():
     register_agent(replace(AGENTS[_name], memory=_memory))

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from agents.mpc import model_config
 from agents.offpolicy import memory_bytes as offpolicy_bytes
+from testbed.config import part
 from testbed.tasks import Task
 
 F32 = 4
@@ -61,38 +61,32 @@ def bc(task: Task, cfg: Any, n_envs: int) -> int:
         activations(cfg.batch_size, cfg.hidden, cfg.layers)
 
 
-def world_model(model: str, settings: str, task: Task) -> int:
+def world_model(cfg: Any, task: Task) -> int:
     """A learned model's members while they fit, and a fitting batch through them (mujoco: nothing learned)."""
-    if model == "mujoco":
+    if cfg.model == "mujoco":
         return 0
-    m = model_config(model, settings)
+    m = part(cfg, "model_settings")
     members = getattr(m, "members", 1)
     inp, out = task.obs_dim + task.act_dim, 2 * task.obs_dim
     return members * (trained(mlp_weights(inp, out, m.hidden, m.layers)) + activations(m.batch_size, m.hidden,
                                                                                         m.layers))
 
 
-def planning(task: Task, n_envs: int, population: int, particles: int, horizon: int, hidden: int) -> int:
-    """The batch all envs' planners score in one model step (population x particles rollouts per env): the
-    sequences, the rolled-out states and one hidden layer's activations at a time."""
-    batch = n_envs * population * particles
-    return F32 * batch * (horizon * task.act_dim + 4 * task.obs_dim + 2 * hidden)
+def planning(task: Task, n_envs: int, cfg: Any, extra: int = 0) -> int:
+    """The batch all envs' planners score in one model step (population (+ extra) x particles rollouts per
+    env): the sequences, the rolled-out states and one hidden layer's activations at a time."""
+    plan = part(cfg, "planner_settings")
+    hidden = 0 if cfg.model == "mujoco" else part(cfg, "model_settings").hidden
+    particles = cfg.particles if cfg.model == "ensemble" else 1
+    batch = n_envs * (getattr(plan, "population", 1) + extra) * particles
+    return F32 * batch * (plan.horizon * task.act_dim + 4 * task.obs_dim + 2 * hidden)
 
 
-def mpc(model: str):
-    """The estimate for an mpc agent planning on `model` (mlp, ensemble, mujoco)."""
-
-    def estimate(task: Task, cfg: Any, n_envs: int) -> int:
-        hidden = 0 if model == "mujoco" else model_config(model, cfg.model_settings).hidden
-        particles = cfg.particles if model == "ensemble" else 1
-        return world_model(model, cfg.model_settings, task) + planning(task, n_envs, cfg.population, particles,
-                                                                         cfg.horizon, hidden)
-
-    return estimate
+def mpc(task: Task, cfg: Any, n_envs: int) -> int:
+    """An mpc agent: its world model and its plans."""
+    return world_model(cfg, task) + planning(task, n_envs, cfg)
 
 
 def mpc_value(task: Task, cfg: Any, n_envs: int) -> int:
     """The off-policy learner's replay and nets, the world model, and plans over population + proposals."""
-    hidden = model_config(cfg.model, cfg.model_settings).hidden
-    return offpolicy_bytes(task, cfg, n_envs) + world_model(cfg.model, cfg.model_settings, task) + \
-        planning(task, n_envs, cfg.population + cfg.proposals, cfg.particles, cfg.horizon, hidden)
+    return offpolicy_bytes(task, cfg, n_envs) + world_model(cfg, task) + planning(task, n_envs, cfg, cfg.proposals)

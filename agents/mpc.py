@@ -12,42 +12,26 @@ records them and hands them over as obs["state"].
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import fields
+from dataclasses import field
 from typing import Annotated, Any
 
 import numpy as np
 import torch
 
-from planners import PLANNERS, make_planner
+from planners import PLANNER_CONFIGS, make_planner
 from planners.base import plan_together
 from testbed.collect import Collector
-from testbed.config import at_least, between, build, config_class, one_of, split_overrides
+from testbed.config import Part, at_least, between, config_class, one_of, part
 from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Budget, Episodes, EpochStats, Obs
 from world_models.common import episode_transitions, part_errors
 from world_models.cost import PARTICLES, RISK, SHAPINGS, CostConfig, make_batched_cost, make_cost
-from world_models.registry import get_model
+from world_models.registry import MODEL_CONFIGS, make_model
 
 SAMPLING = ("random", "cem", "icem", "mppi")
 CASADI = "casadi"
-
-
-def model_config(name: str, settings: str) -> Any:
-    """The config of world model `name` from comma-separated field=value `settings` (checked)."""
-    spec = get_model(name)
-    return build(spec.config_cls, split_overrides(_settings(settings), {"m": spec.config_cls})["m"], f"model {name}")
-
-
-def model_from_settings(name: str, settings: str, task: Task, seed: int) -> Any:
-    """World model `name` for `task`, its config from `settings` (model_config)."""
-    return get_model(name).make(task, model_config(name, settings), seed)
-
-
-def _settings(text: str) -> list[str]:
-    """'a=1,b=2' -> ['a=1', 'b=2']."""
-    return [p for p in text.split(",") if p]
 
 
 @config_class
@@ -57,14 +41,14 @@ class MPCConfig:
     planner: Annotated[str, one_of(*SAMPLING, CASADI)] = "icem"
     """planner: random, cem, icem, mppi (sampling), or casadi (IPOPT on the mlp model's exact derivatives).
     Learned models and the simulator (mpc_oracle) plan with the same planner and settings by default"""
-    horizon: Annotated[int, between(1, 1_000)] = 10
-    """planning horizon in env steps"""
-    population: Annotated[int, between(1, 100_000)] = 32
-    """action sequences per planner iteration (iCEM's first; it decays over the iterations)"""
-    iterations: Annotated[int, between(1, 10_000)] = 3
-    """planner iterations per env step"""
-    elites: Annotated[int, between(1, 100_000)] = 8
-    """cheapest sequences the sampling distribution is refitted to (cem, icem; mppi and random have none)"""
+    model: Annotated[str, one_of("ensemble", "mlp")] = "ensemble"
+    """world model planned on: ensemble (PETS: probabilistic members, trajectory sampling) or mlp"""
+    planner_settings: Annotated[dict, Part("planner", PLANNER_CONFIGS, by="planner", horizon=10, population=32,
+                                           iterations=3, elites=8)] = field(default_factory=dict)
+    """the planner's own settings, planner.FIELD=VALUE (e.g. planner.population=64); this agent plans 10
+    steps ahead with a population of 32, 3 iterations and 8 elites unless told otherwise"""
+    model_settings: Annotated[dict, Part("model", MODEL_CONFIGS, by="model")] = field(default_factory=dict)
+    """the world model's own settings, model.FIELD=VALUE (e.g. model.members=5, model.hidden=128)"""
     particles: Annotated[int, PARTICLES] = 5
     """model rollouts per sequence for a stochastic model (PETS uses 20); deterministic models use 1"""
     shaping: Annotated[str, one_of(*SHAPINGS)] = "reach"
@@ -81,13 +65,18 @@ class MPCConfig:
     """rollouts of every env per epoch (2 x 2 envs x 50 steps = 200 env steps on Fetch)"""
     action_noise: Annotated[float, at_least(0)] = 0.0
     """std of Gaussian noise on the planned action while exploring"""
-    model_settings: str = ""
-    """extra model config as comma-separated field=value, e.g. members=5,hidden=128"""
-    planner_settings: str = ""
-    """extra planner config as comma-separated field=value, e.g. elites=20,alpha=0.1"""
 
     def __post_init__(self) -> None:
         CostConfig(self.particles, self.shaping, self.risk)  # the cost's own checks of its settings
+        if self.planner == CASADI and self.model != "mlp":
+            raise ValueError(f"planner casadi needs the mlp model written as a casadi expression, not {self.model!r}")
+
+
+@config_class
+class MLPMPCConfig(MPCConfig):
+    """MPC on one deterministic MLP."""
+
+    model: str = "mlp"
 
 
 @config_class
@@ -95,7 +84,8 @@ class OracleMPCConfig(MPCConfig):
     """Planning on the simulator: no model to seed with random data; the same planner as the learned
     models (bench/oracle_mpc.py: 10/10 on Push and PickAndPlace with iCEM 32, 8 elites)."""
 
-    # new defaults only: MPCConfig's docstrings describe these fields (field_docs reads the bases)
+    model: Annotated[str, one_of("mujoco")] = "mujoco"
+    """the MuJoCo simulator itself, stepped from the recorded states"""
     random_rollouts: int = 0
 
 
@@ -108,19 +98,13 @@ def epoch_steps(task: Task, cfg: MPCConfig, n_envs: int) -> int:
 class MPCAgent:
     """A world model (mlp, ensemble or mujoco), refitted every epoch, and one sampling planner per env."""
 
-    def __init__(self, task: Task, cfg: MPCConfig, model: str, seed: int = 0) -> None:
+    def __init__(self, task: Task, cfg: MPCConfig, seed: int = 0) -> None:
         if task.goal_dim == 0:
             raise UserError(f"mpc agents plan towards goals; {task.name} has none")
         self.task, self.cfg, self.seed = task, cfg, seed
-        self.model = model_from_settings(model, cfg.model_settings, task, seed)
+        self.model = make_model(cfg.model, task, part(cfg, "model_settings"), seed)
         self.on_states = bool(getattr(self.model, "uses_state", False))  # plans on MuJoCo states
-        if cfg.planner == CASADI and model != "mlp":
-            raise UserError(f"planner casadi needs the mlp model written as a casadi expression, not {model!r}")
-        planner_cls = PLANNERS[cfg.planner][0]
-        given = split_overrides(_settings(cfg.planner_settings), {"p": planner_cls})["p"]
-        common = {k: getattr(cfg, k) for k in ("horizon", "population", "iterations", "elites")
-                  if k in {f.name for f in fields(planner_cls)}}
-        self.planner_cfg = build(planner_cls, {**common, **given}, f"planner {cfg.planner}")
+        self.planner_cfg = part(cfg, "planner_settings")
         self.planners: list[Any] = []
         self.gen = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng([seed, 17])

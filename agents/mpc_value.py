@@ -17,24 +17,25 @@ Shapes: D observation, G goal, A action, H planning horizon, M proposals.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import field
 from typing import Annotated, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from agents.mpc import model_from_settings
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from planners.base import plan_together
 from planners.icem import ICEM, ICEMConfig
 from testbed.collect import Collector
-from testbed.config import at_least, between, config_class, one_of
+from testbed.config import Part, at_least, between, config_class, one_of, part
 from testbed.errors import UserError
 from testbed.protocols import Transitions
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
 from world_models.common import episode_transitions, part_errors
 from world_models.cost import PARTICLES, SHAPINGS, CostConfig, make_batched_cost
+from world_models.registry import MODEL_CONFIGS, make_model
 
 RULES = ("ddpg", "td3")
 """critics with a deterministic actor, whose value at the horizon is Q(s, pi(s))"""
@@ -50,18 +51,16 @@ class MPCValueConfig(OffPolicyConfig):
     """the actor-critic learning the terminal value: ddpg or td3"""
     model: Annotated[str, one_of("ensemble", "mlp")] = "ensemble"
     """world model planned on: ensemble (PETS) or mlp"""
-    model_settings: str = "members=5,elites=3,max_epochs=25"
-    """model config as comma-separated field=value"""
+    model_settings: Annotated[dict, Part("model", MODEL_CONFIGS, by="model", members=5, elites=3,
+                                         max_epochs=25)] = field(default_factory=dict)
+    """the world model's own settings, model.FIELD=VALUE; this agent's ensemble has 5 members (3 elites)
+    fitted for at most 25 epochs at every refit unless told otherwise"""
     refit_every: Annotated[int, between(1, 100_000)] = 25
     """cycles between refits of the model on the whole replay (a cycle is one rollout of every env)"""
-    horizon: Annotated[int, between(1, 1_000)] = 5
-    """planning horizon H in env steps; the critic scores what lies beyond"""
-    population: Annotated[int, between(1, 100_000)] = 32
-    """iCEM's first population"""
-    iterations: Annotated[int, between(1, 10_000)] = 3
-    """iCEM iterations per plan"""
-    elites: Annotated[int, between(1, 100_000)] = 8
-    """iCEM elites"""
+    planner_settings: Annotated[dict, Part("planner", {"icem": ICEMConfig}, horizon=5, population=32, iterations=3,
+                                           elites=8)] = field(default_factory=dict)
+    """iCEM's settings, planner.FIELD=VALUE; this agent plans 5 steps ahead (the critic scores what lies
+    beyond) with a first population of 32, 3 iterations and 8 elites unless told otherwise"""
     proposals: Annotated[int, between(1, 100_000)] = 8
     """actor rollouts in the model scored in every plan (one without noise)"""
     proposal_noise: Annotated[float, at_least(0)] = 0.2
@@ -97,9 +96,8 @@ class MPCValueAgent(OffPolicyAgent):
             raise UserError(f"mpc_value plans towards goals; {task.name} has none")
         super().__init__(task, cfg, cfg.rule, seed)
         self.cfg: MPCValueConfig = cfg
-        self.model = model_from_settings(cfg.model, cfg.model_settings, task, seed)
-        self.planner_cfg = ICEMConfig(horizon=cfg.horizon, population=cfg.population, iterations=cfg.iterations,
-                                      elites=cfg.elites)
+        self.model = make_model(cfg.model, task, part(cfg, "model_settings"), seed)
+        self.planner_cfg: ICEMConfig = part(cfg, "planner_settings")
         self.planners: list[ICEM] = []
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.fitted = False
@@ -170,7 +168,7 @@ class MPCValueAgent(OffPolicyAgent):
         """The actor rolled out in the model for H steps, M times from each of the starts (B, D) towards its
         goal (B, G), all envs in one batch: (B, M, H, A); proposal 0 of each without noise, the others with
         proposal_noise on every action."""
-        m, h, b = self.cfg.proposals, self.cfg.horizon, starts.shape[0]
+        m, h, b = self.cfg.proposals, self.planner_cfg.horizon, starts.shape[0]
         s = torch.as_tensor(starts, dtype=torch.float32).repeat_interleave(m, dim=0)  # (B * M, D)
         g = np.repeat(goals, m, axis=0)
         clean = torch.arange(b * m) % m == 0

@@ -16,10 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents.mpc import model_from_settings
+from testbed.config import build, split_overrides
 from testbed.loop import from_run_dir, load_agent, make_agent
 from testbed.runs import load_checkpoint
 from world_models.common import episode_transitions
+from world_models.ensemble import EnsembleConfig
+from world_models.registry import make_model
 
 
 def main() -> None:
@@ -35,7 +37,8 @@ def main() -> None:
     obs, _, _, act = agent.replay.all_episodes()
     every = episode_transitions(obs, act)
     probe = np.random.default_rng(0).integers(0, len(every.obs), 2000)
-    model = model_from_settings("ensemble", args.settings, run.task, 0)
+    given = split_overrides([p for p in args.settings.split(",") if p], {"model": EnsembleConfig})["model"]
+    model = make_model("ensemble", run.task, build(EnsembleConfig, given, "model ensemble"), 0)
     for n in (int(e) for e in args.episodes.split(",")):
         stats = model.fit(episode_transitions(obs[:n], act[:n]))
         mean, _ = model.predict(torch.tensor(every.obs[probe]), torch.tensor(every.action[probe]))

@@ -31,9 +31,10 @@ def main() -> None:
     from testbed.types import Budget
 
     for task in args.tasks.split(","):
-        overrides = [f"population={args.population}", f"horizon={args.horizon}", f"iterations={args.iterations}",
+        overrides = [f"planner.population={args.population}", f"planner.horizon={args.horizon}",
+                     f"planner.iterations={args.iterations}",
                      f"shaping={args.shaping}", "rollouts_per_epoch=1", f"n_test={args.episodes}", "n_envs=2",
-                     "n_workers=0", f"planner={args.planner}", f"planner_settings=elites={args.elites}"]
+                     "n_workers=0", f"planner={args.planner}", f"planner.elites={args.elites}"]
         run = resolve(task, "mpc_oracle", 0, overrides, Budget(epochs=1), OUT / f"{task}_{int(time.time())}")
         t0 = time.perf_counter()
         row = train(run)[-1]

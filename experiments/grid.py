@@ -51,7 +51,8 @@ def demo_id(task: str) -> str:
     return default_id(TASKS[task], demo_expert(task))
 
 
-ORACLE_EXPERT = ("rollouts_per_epoch=1", "population=16", "horizon=8", "iterations=2", "n_test=10", "n_workers=0")
+ORACLE_EXPERT = ("rollouts_per_epoch=1", "planner.population=16", "planner.horizon=8", "planner.iterations=2",
+                 "n_test=10", "n_workers=0")
 """the mpc_oracle planner that demonstrates tasks without a scripted expert (the Hand tasks: 0.80-0.90
 success at ~6.5 env steps/s, bench/RESULTS.md, chapter 3); one epoch of it makes the expert's run folder"""
 
@@ -171,7 +172,8 @@ def prepare(preset: Preset, report_dir: Path) -> None:
         for task, name, seed in cells(preset):
             check_held(preset, task, name, seed, cell_dir(report_dir, task, name, seed), every[task])
     report_dir.mkdir(parents=True, exist_ok=True)
-    marker.write_text(json.dumps(asdict(preset), indent=2))
+    with runs.atomic(marker) as tmp:  # a kill mid-write must not leave a corrupt marker that refuses every rerun
+        tmp.write_text(json.dumps(asdict(preset), indent=2))
 
 
 SAME = ("task", "agent", "seed", "train", "agent_config", "settings")

@@ -35,6 +35,8 @@ PLANNERS: dict[str, tuple[type, type]] = {
     "casadi": (CasadiConfig, CasadiMPC),
 }
 """name -> (frozen config class, planner class); the class is called as cls(cfg, act_dim, seed, **extra)."""
+PLANNER_CONFIGS: dict[str, type] = {name: cfg for name, (cfg, _) in PLANNERS.items()}
+"""name -> config class (an agent's `planner.FIELD=VALUE` sets that class's fields)"""
 
 
 def make_planner(name: str, cfg: Any | None, act_dim: int, seed: int = 0, **extra: Any) -> Any:
@@ -52,6 +54,6 @@ def make_planner(name: str, cfg: Any | None, act_dim: int, seed: int = 0, **extr
 
 
 __all__ = [
-    "CEM", "ICEM", "MPPI", "PLANNERS", "CEMConfig", "CasadiConfig", "CasadiMPC", "ICEMConfig", "MPPIConfig",
-    "RandomConfig", "RandomShooting", "SamplingConfig", "SamplingPlanner", "make_planner", "shift",
+    "CEM", "ICEM", "MPPI", "PLANNERS", "PLANNER_CONFIGS", "CEMConfig", "CasadiConfig", "CasadiMPC", "ICEMConfig",
+    "MPPIConfig", "RandomConfig", "RandomShooting", "SamplingConfig", "SamplingPlanner", "make_planner", "shift",
 ]

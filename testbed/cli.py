@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing
 import os
 import signal
@@ -67,27 +66,22 @@ def agents(
     from rich.markup import escape
 
     from testbed import settings as settings_mod
-    from testbed.config import declared, field_docs, to_dict
+    from testbed.config import setting_rows
     from testbed.loop import TrainConfig, resolve
     from testbed.registry import get_agent
 
     spec = get_agent(settings)
-    values: dict[str, object] = {}
-    shipped: set[str] = set()
+    needs = {"demos": "ID"} if spec.takes_demos else {}
+    cfgs, shipped = (TrainConfig(), spec.config_cls(**needs)), set()
     if task is not None:
-        needs = ["demos=ID"] if spec.takes_demos else []
-        run = resolve(task, settings, 0, [f"settings={use}", *needs], Budget(epochs=1), Path("unused"))
-        values = {**to_dict(run.train_cfg), **to_dict(run.agent_cfg)}
-        shipped = {o.split("=", 1)[0] for o in run.settings_applied}
+        run = resolve(task, settings, 0, [f"settings={use}", *(f"{k}={v}" for k, v in needs.items())],
+                      Budget(epochs=1), Path("unused"))
+        cfgs, shipped = (run.train_cfg, run.agent_cfg), {o.split("=", 1)[0] for o in run.settings_applied}
     title = f"settings of {settings}" + (f" on {task} (settings={use}; * = shipped for this task)" if task else "")
     table = Table("setting", "value" if task else "default", "valid", "what", title=f"{title} (train field=value ...)")
-    for cls in (TrainConfig, spec.config_cls):
-        docs, rules = field_docs(cls), declared(cls)
-        for f in dataclasses.fields(cls):
-            value = repr(values[f.name]) if task else repr(f.default)
-            valid = str(rules[f.name]) if f.name in rules else "true, false" if isinstance(f.default, bool) else "text"
-            table.add_row(f.name + (" *" if f.name in shipped else ""), escape(value), escape(valid),
-                          escape(docs.get(f.name, "")))
+    for cfg in cfgs:
+        for name, value, valid, what in setting_rows(cfg):
+            table.add_row(name + (" *" if name in shipped else ""), escape(repr(value)), escape(valid), escape(what))
     console.print(table)
     console.print(f"named sets (settings=NAME): {', '.join(settings_mod.names(spec.settings_file))}; "
                   f"default {settings_mod.DEFAULT}")

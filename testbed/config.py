@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import inspect
 import math
 import textwrap
@@ -59,7 +60,47 @@ class OneOf:
         return ", ".join(self.options)
 
 
-Rule = Range | OneOf
+class Part:
+    """A field holding the settings of one part of an agent (its planner, its world model): {field: value}
+    for the part's own config class, given on the command line as `PREFIX.FIELD=VALUE` (`planner.elites=20`)
+    and in a settings file as a table. The class is `choices[cfg.<by>]` (the part another field names) or
+    the only one of `choices`; `defaults` are this agent's values for the part's fields, applied where the
+    chosen class has the field, under what the run gives."""
+
+    def __init__(self, prefix: str, choices: dict[str, type], by: str | None = None, **defaults: Any) -> None:
+        self.prefix, self.choices, self.by, self.defaults = prefix, choices, by, defaults
+
+    def chosen(self, cfg: Any) -> tuple[str, type]:
+        """(name, config class) of the part cfg holds."""
+        name = getattr(cfg, self.by) if self.by else next(iter(self.choices))
+        return name, self.choices[name]
+
+    def build(self, cfg: Any, given: dict[str, Any]) -> Any:
+        """The part's config: its class's defaults, this agent's, then `given`; ValueError naming PREFIX.FIELD."""
+        name, cls = self.chosen(cfg)
+        own = field_types(cls)
+        unknown = sorted(set(given) - set(own))
+        if unknown:
+            raise ValueError(f"{self.prefix} {name} has no setting {', '.join(unknown)}; its settings: "
+                             f"{', '.join(own)}")
+        values = {k: v for k, v in self.defaults.items() if k in own} | given
+        try:
+            return cls(**values)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{self.prefix}.{e}") from None
+
+    def fields(self) -> dict[str, Any]:
+        """Every field any choice declares, with its type (a command line value is typed by it)."""
+        out: dict[str, Any] = {}
+        for cls in self.choices.values():
+            out = field_types(cls) | out
+        return out
+
+    def __str__(self) -> str:
+        return f"{self.prefix}.FIELD=VALUE"
+
+
+Rule = Range | OneOf | Part
 
 
 def between(lo: float, hi: float) -> Range:
@@ -96,22 +137,29 @@ def _num(x: float) -> str:
     return f"{int(x):,}" if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
 
 
+@functools.cache
 def declared(cls: type) -> dict[str, Rule]:
     """The Range or OneOf each field of a dataclass declares (a subclass that only gives a field a new
     default keeps its base's rule)."""
     rules: dict[str, Rule] = {}
     for klass in reversed([k for k in cls.__mro__ if dataclasses.is_dataclass(k)]):
         for name, hint in typing.get_type_hints(klass, include_extras=True).items():
-            found = [m for m in getattr(hint, "__metadata__", ()) if isinstance(m, Range | OneOf)]
+            found = [m for m in getattr(hint, "__metadata__", ()) if isinstance(m, Range | OneOf | Part)]
             if found:
                 rules[name] = found[0]
     return rules
 
 
 def check_declared(cfg: Any) -> None:
-    """ValueError naming the first field of cfg outside its declared Range or OneOf."""
+    """ValueError naming the first field of cfg outside its declared Range or OneOf, or a part (Part) whose
+    settings its own config refuses."""
     for name, rule in declared(type(cfg)).items():
         value = getattr(cfg, name)
+        if isinstance(rule, Part):
+            if not isinstance(value, dict):
+                raise ValueError(f"{name} is given setting by setting, as {rule}; got {value!r}")
+            rule.build(cfg, value)
+            continue
         if isinstance(rule, Range) and (isinstance(value, bool) or not isinstance(value, int | float)):
             raise ValueError(f"{name} must be a number in {rule}, got {value!r}")
         if isinstance(rule, OneOf) and not isinstance(value, str):
@@ -122,6 +170,18 @@ def check_declared(cfg: Any) -> None:
                 raise ValueError(f"{name} must be one of {rule}, got {shown}")
             raise ValueError(f"{name} must be {'in ' if rule.lo is not None and rule.hi is not None else ''}{rule}, "
                              f"got {shown}")
+
+
+def part(cfg: Any, name: str) -> Any:
+    """The built config of cfg's Part field `name` (e.g. the planner's ICEMConfig)."""
+    rule = declared(type(cfg))[name]
+    assert isinstance(rule, Part), f"{name} is not a part"
+    return rule.build(cfg, getattr(cfg, name))
+
+
+def parts(cls: type) -> dict[str, tuple[str, Part]]:
+    """prefix -> (field name, Part) of every Part field of cls."""
+    return {r.prefix: (name, r) for name, r in declared(cls).items() if isinstance(r, Part)}
 
 
 def config_class(cls: type) -> type:
@@ -153,7 +213,9 @@ def _coerce(text: str, kind: Any, name: str) -> Any:
             return float(text)
         return text
     except ValueError:
-        raise UserError(f"override {name}={text!r}: expected a {getattr(kind, '__name__', kind)}") from None
+        kind_name = getattr(kind, "__name__", str(kind))
+        raise UserError(f"override {name}={text!r}: expected {'an' if kind_name[0] in 'aeiou' else 'a'} "
+                        f"{kind_name}") from None
 
 
 def field_types(cls: type) -> dict[str, Any]:
@@ -203,6 +265,14 @@ def split_overrides(pairs: list[str], classes: dict[str, type]) -> dict[str, dic
             if name in types:
                 out[label][name] = _coerce(text, types[name], name)
                 break
+            prefix, dot, sub = name.partition(".")
+            if dot and prefix in parts(cls):
+                field, rule = parts(cls)[prefix]
+                sub_types = rule.fields()
+                if sub not in sub_types:
+                    raise UserError(f"unknown setting {name!r}; {prefix} settings: {', '.join(sorted(sub_types))}")
+                out[label].setdefault(field, {})[sub] = _coerce(text, sub_types[sub], name)
+                break
         else:
             valid = sorted({f for cls in classes.values() for f in field_types(cls)})
             raise UserError(f"unknown setting {name!r}; valid settings: {', '.join(valid)}")
@@ -219,6 +289,23 @@ def field_docs(cls: type) -> dict[str, str]:
                     isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
                 docs[field.target.id] = " ".join(str(doc.value.value).split())
     return docs
+
+
+def setting_rows(cfg: Any) -> list[tuple[str, Any, str, str]]:
+    """(name, value, what is valid, docstring) of every field of cfg, a part's fields (Part) as PREFIX.FIELD
+    rows with the values the part is built with."""
+    rows = []
+    docs, rules = field_docs(type(cfg)), declared(type(cfg))
+    for f in dataclasses.fields(cfg):
+        rule, value = rules.get(f.name), getattr(cfg, f.name)
+        if isinstance(rule, Part):
+            name, _ = rule.chosen(cfg)
+            rows += [(f"{rule.prefix}.{sub}", v, valid, f"({rule.prefix} {name}) {doc}")
+                     for sub, v, valid, doc in setting_rows(rule.build(cfg, value))]
+            continue
+        valid = str(rule) if rule is not None else "true, false" if isinstance(value, bool) else "text"
+        rows.append((f.name, value, valid, docs.get(f.name, "")))
+    return rows
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -9,6 +9,7 @@ configs. Patterns apply in file order, so a later, narrower table wins over an e
     n_test = 20
     [tuned.FetchPush]
     batch_size = 1024
+    planner.population = 64  # a part's field (testbed.config.Part): planner.population=64
 
 `settings=NAME` on the command line picks a set (default `tuned`; `defaults` applies none);
 `settings=FILE.toml` the one set of a file of the same form (as `testbed tune` writes), and
@@ -81,7 +82,18 @@ def pick(path: Path | None, task: str, name: str = DEFAULT) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for pattern, values in sets[name].items():
         if fnmatchcase(task, pattern):
-            out.update(values)
+            out.update(flat(values))
+    return out
+
+
+def flat(values: dict[str, Any]) -> dict[str, Any]:
+    """A part's table as dotted fields: {"planner": {"population": 64}} -> {"planner.population": 64}."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update({f"{key}.{k}": v for k, v in value.items()})
+        else:
+            out[key] = value
     return out
 
 

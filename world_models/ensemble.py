@@ -183,7 +183,7 @@ class EnsembleModel:
         the device decides, so a run moved to a GPU plans in bfloat16 as asked."""
         if self.cfg.plan_dtype == "bfloat16" and self.device.type == "cpu" and not native_bf16():
             if not self._told_float32:
-                print("model_settings: plan_dtype=bfloat16 needs a CPU with bfloat16 matmuls (amx_bf16, "
+                print("model.plan_dtype=bfloat16 needs a CPU with bfloat16 matmuls (amx_bf16, "
                       "avx512_bf16 or bf16), which this one lacks (emulated: ~23x slower); planning in float32",
                       file=sys.stderr)
                 self._told_float32 = True

@@ -35,6 +35,9 @@ MODELS: dict[str, ModelSpec] = {
     ]
 }
 
+MODEL_CONFIGS: dict[str, type] = {name: spec.config_cls for name, spec in MODELS.items()}
+"""model name -> its config class (an agent's `model.FIELD=VALUE` sets that class's fields)"""
+
 
 def get_model(name: str) -> ModelSpec:
     """The spec called `name`, or a UserError listing the valid names."""

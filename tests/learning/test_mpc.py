@@ -1,10 +1,11 @@
 """Model-based agents: real training runs on FetchReach with small budgets."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
 
-import agents.mpc
 import world_models.ensemble
 from agents.offpolicy import OffPolicyAgent
 from testbed.collect import Collector
@@ -13,6 +14,8 @@ from testbed.loop import make_agent, resolve, train
 from testbed.tasks import TASKS
 from testbed.types import Budget
 from world_models.common import NotFittedError
+from world_models.ensemble import EnsembleConfig
+from world_models.registry import make_model
 
 
 def _train(agent: str, tmp_path, steps: int, *overrides: str, until: float | None = None) -> list[dict]:
@@ -30,29 +33,30 @@ def test_mpc_ensemble_reaches_0_8_on_fetch_reach_within_1000_steps(tmp_path):
 
 
 def test_mpc_mlp_with_the_casadi_planner_reaches_fetch_reach_goals(tmp_path):
-    rows = _train("mpc_mlp", tmp_path, 300, "planner=casadi", "horizon=5", until=0.8)
+    rows = _train("mpc_mlp", tmp_path, 300, "planner=casadi", "planner.horizon=5", until=0.8)
     assert max(r["test_success_rate"] for r in rows) >= 0.8, rows
     assert "casadi_failures" in rows[-1]
 
 
 def test_mpc_oracle_plans_on_the_simulator_to_fetch_reach_goals(tmp_path):
-    run = resolve("FetchReach", "mpc_oracle", 0, ["n_test=2", "horizon=5", "population=16", "iterations=2",
-                                                  "rollouts_per_epoch=1"], Budget(epochs=1), tmp_path / "oracle")
+    small = ["planner.horizon=5", "planner.population=16", "planner.iterations=2"]
+    run = resolve("FetchReach", "mpc_oracle", 0, ["n_test=2", *small, "rollouts_per_epoch=1"], Budget(epochs=1),
+                  tmp_path / "oracle")
     assert run.agent_cfg.planner == "icem" and run.agent_cfg.random_rollouts == 0
     rows = train(run)
     assert rows[-1]["train_success_rate"] >= 0.5 and rows[-1]["test_success_rate"] == 1.0, rows
 
 
 @pytest.mark.parametrize("overrides, needle", [
-    (["horizon=0"], "horizon"),
-    (["population=0"], "population"),
+    (["planner.horizon=0"], "planner.horizon must be in [1, 1,000], got 0"),
+    (["planner.population=0"], "planner.population must be in"),
     (["planner=lbfgs"], "planner must be one of"),
-    (["planner_settings=elites=1000"], "elites"),
-    (["model_settings=members=0"], "members"),
+    (["planner.elites=1000"], "planner.elites must be between 1 and population"),
+    (["model.members=0"], "model.members must be in [1, 64], got 0"),
     (["risk=-1"], "risk"),
 ])
 def test_bad_planner_and_model_settings_are_one_line_errors(tmp_path, overrides, needle):
-    with pytest.raises((UserError, ValueError), match=needle):
+    with pytest.raises((UserError, ValueError), match=re.escape(needle)):
         run = resolve("FetchReach", "mpc_ensemble", 0, overrides, Budget(epochs=1), tmp_path / "r")
         train(run)
     assert not (tmp_path / "r").exists()
@@ -111,7 +115,7 @@ def test_mpc_value_ramps_the_critic_in(tmp_path):
 def test_bfloat16_planning_falls_back_to_float32_on_a_cpu_without_bf16_matmuls(monkeypatch, capsys):
     """The model's device decides: a CPU without bf16 matmuls plans in float32 (said once), a GPU in bfloat16."""
     monkeypatch.setattr(world_models.ensemble, "native_bf16", lambda: False)
-    model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
+    model = make_model("ensemble", TASKS["FetchReach"], EnsembleConfig(plan_dtype="bfloat16"), 0)
     assert model.cfg.plan_dtype == "bfloat16" and model._elites()[0][1].dtype == torch.float32
     model._elite_params = None
     model._elites()
@@ -119,5 +123,5 @@ def test_bfloat16_planning_falls_back_to_float32_on_a_cpu_without_bf16_matmuls(m
     model.device, model._elite_params = torch.device("cuda"), None  # what to_device("cuda") sets; no GPU here
     assert model._elites()[0][1].dtype == torch.bfloat16
     monkeypatch.setattr(world_models.ensemble, "native_bf16", lambda: True)
-    model = agents.mpc.model_from_settings("ensemble", "plan_dtype=bfloat16", TASKS["FetchReach"], 0)
+    model = make_model("ensemble", TASKS["FetchReach"], EnsembleConfig(plan_dtype="bfloat16"), 0)
     assert model._elites()[0][1].dtype == torch.bfloat16 and capsys.readouterr().err == ""

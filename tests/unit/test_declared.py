@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from testbed.config import OneOf, Range, build, declared, field_types
+from testbed.config import OneOf, Part, Range, build, declared, field_types
 from testbed.errors import UserError
 from testbed.loop import TrainConfig, check_memory, make_agent, resolve
 from testbed.registry import AGENTS, load_plugins
@@ -59,8 +59,16 @@ def outside(rule: Range | OneOf, kind: type) -> list[str]:
 
 
 def fields_of(cls: type) -> list[tuple[str, type, Range | OneOf]]:
-    rules, types = declared(cls), field_types(cls)
-    return [(name, typing.get_origin(types[name]) or types[name], rule) for name, rule in rules.items()]
+    """(name, type, rule) of every declared field, a part's (Part) as PREFIX.FIELD of its default choice."""
+    types, out = field_types(cls), []
+    for name, rule in declared(cls).items():
+        if isinstance(rule, Part):
+            default = {f.name: f.default for f in dataclasses.fields(cls)}
+            sub = rule.choices[default[rule.by]] if rule.by else next(iter(rule.choices.values()))
+            out += [(f"{rule.prefix}.{n}", k, r) for n, k, r in fields_of(sub)]
+        else:
+            out.append((name, typing.get_origin(types[name]) or types[name], rule))
+    return out
 
 
 CLASSES = [(f"agent {a}", AGENTS[a].config_cls) for a in AGENT_NAMES] + list(PARTS.items())
@@ -102,10 +110,12 @@ def test_every_agent_estimates_its_memory_and_sizes_at_their_ceilings_are_refuse
         check_memory(run, available=1 * GiB)
     sizes = {"hidden": 16_384, "layers": 64, "population": 100_000, "particles": 1_000, "batch_size": 1_000_000}
     big = [f"{k}={v}" for k, v in sizes.items() if k in field_types(spec.config_cls)]
+    if "planner_settings" in field_types(spec.config_cls):
+        big.append("planner.population=100000")
     if agent == "mpc_mlp":
-        big.append("model_settings=hidden=16384,layers=64")
+        big += ["model.hidden=16384", "model.layers=64"]
     if agent in ("mpc_ensemble", "mpc_value"):
-        big.append("model_settings=hidden=4096,layers=64,members=64")
+        big += ["model.hidden=4096", "model.layers=64", "model.members=64"]
     run = resolve("FetchPush", agent, 0, [*needs(agent), *big], Budget(epochs=1), tmp_path)
     if agent == "mpc_oracle":  # plans on the simulator: at its ceilings, slow but small (0.2 GiB)
         check_memory(run, available=1 * GiB)
@@ -154,7 +164,7 @@ def test_out_of_range_on_the_command_line_is_one_line_exit_2_and_nothing_written
     from tests.helpers import cli
 
     for agent, setting in (("ppo", "hidden=1000000"), ("td3_her", "torch_threads=100000"), ("bc", "epochs=-1"),
-                           ("mpc_mlp", "population=0")):
+                           ("mpc_mlp", "planner.population=0")):
         out = tmp_path / agent
         res = cli("train", "--task", "FetchReach", "--agent", agent, "--epochs", "1", "--out", str(out),
                   *needs(agent), setting)
@@ -192,11 +202,10 @@ def as_text(value: object) -> str:
 def train_calls(draw: st.DrawFn) -> tuple[str, list[str]]:
     agent = draw(st.sampled_from(AGENT_NAMES))
     cls = AGENTS[agent].config_cls
-    types = field_types(TrainConfig) | field_types(cls)
-    rules = declared(TrainConfig) | declared(cls)
-    names = draw(st.lists(st.sampled_from(sorted(types)), min_size=1, max_size=3, unique=True))
-    pairs = [f"{n}={as_text(draw(value_for(typing.get_origin(types[n]) or types[n], rules.get(n))))}" for n in names]
-    return agent, pairs
+    known = {name: (kind, rule) for name, kind, rule in fields_of(TrainConfig) + fields_of(cls)}
+    known |= {name: (bool, None) for name, kind in field_types(cls).items() if kind is bool}
+    names = draw(st.lists(st.sampled_from(sorted(known)), min_size=1, max_size=3, unique=True))
+    return agent, [f"{n}={as_text(draw(value_for(*known[n])))}" for n in names]
 
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -258,3 +267,57 @@ def test_random_grids_dry_run_or_one_line(text, tmp_path_factory):
         event("one line")
         assert "\n" not in str(e) and str(e), repr(e)
     assert not (path.parent / "out").exists()
+
+
+# ---- parts: the planner's and the world model's own settings, PREFIX.FIELD=VALUE ------------------------
+
+
+def test_a_part_is_set_field_by_field_over_the_agents_defaults(tmp_path):
+    from testbed.config import part
+    from testbed.loop import run_from_config
+
+    run = resolve("FetchPush", "mpc_ensemble", 0, ["planner.population=64", "model.members=3", "model.elites=2"],
+                  Budget(epochs=1), tmp_path)
+    plan, model = part(run.agent_cfg, "planner_settings"), part(run.agent_cfg, "model_settings")
+    assert (plan.population, plan.horizon, plan.elites, type(plan).__name__) == (64, 10, 8, "ICEMConfig")
+    assert (model.members, model.elites, model.hidden) == (3, 2, 200)
+    assert run_from_config(run.config(), tmp_path).agent_cfg == run.agent_cfg  # config.json keeps what was given
+    value = part(resolve("FetchPush", "mpc_value", 0, [], Budget(epochs=1), tmp_path).agent_cfg, "planner_settings")
+    assert (value.horizon, value.population) == (5, 32)  # mpc_value's own defaults for its planner
+    mppi = part(resolve("FetchPush", "mpc_mlp", 0, ["planner=mppi"], Budget(epochs=1), tmp_path).agent_cfg,
+                "planner_settings")
+    assert (type(mppi).__name__, mppi.population, mppi.horizon) == ("MPPIConfig", 32, 10)  # no elites to take
+
+
+@pytest.mark.parametrize("given, said", [
+    (["planner=mppi", "planner.elites=3"], "planner mppi has no setting elites; its settings: horizon"),
+    (["planner.foo=1"], "unknown setting 'planner.foo'; planner settings: alpha, beta"),
+    (["planner_settings=elites=3"], "planner_settings is given setting by setting, as planner.FIELD=VALUE"),
+    (["planner.population=x"], "override planner.population='x': expected an int"),
+    (["model.members=2", "model.elites=3"], "model.elites must be <= members (2), got 3"),
+    (["planner=casadi"], "planner casadi needs the mlp model"),
+])
+def test_a_bad_part_setting_is_one_line(given, said, tmp_path):
+    with pytest.raises(UserError) as e:
+        resolve("FetchPush", "mpc_ensemble", 0, given, Budget(epochs=1), tmp_path)
+    assert said in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_a_settings_file_sets_a_part_as_a_table(tmp_path):
+    from testbed.config import part
+
+    best = tmp_path / "best.toml"
+    best.write_text('[best."Fetch*"]\nplanner.population = 48\n[best.FetchPush.model]\nhidden = 64\n')
+    run = resolve("FetchPush", "mpc_mlp", 0, [f"settings={best}"], Budget(epochs=1), tmp_path)
+    assert part(run.agent_cfg, "planner_settings").population == 48
+    assert part(run.agent_cfg, "model_settings").hidden == 64
+    assert set(run.settings_applied) == {"planner.population=48", "model.hidden=64"}
+
+
+def test_settings_table_shows_the_parts_fields():
+    from tests.helpers import cli
+
+    res = cli("agents", "--settings", "mpc_value")
+    rows = {x.split("│")[1].strip(): x for x in res.stdout.splitlines() if x.startswith("│ ")}
+    assert "5" in rows["planner.horizon"] and "(planner icem)" in rows["planner.horizon"]
+    assert "[1, 64]" in rows["model.members"] and "│ 5 " in rows["model.members"]

@@ -50,14 +50,14 @@ def reach_demos(tmp_path_factory):
     mp.undo()
 
 
+SMALL_PLANS = ["planner.population=16", "planner.iterations=2", "planner.horizon=5"]
 MOVERS = {
     "ddpg_her": ["n_cycles=2"],
     "sac_her": ["n_cycles=2", "n_critics=3", "critic_layernorm=true"],
     "ppo": ["n_cycles=1", "rollouts_per_cycle=2", "update_epochs=2"],
-    "mpc_mlp": ["rollouts_per_epoch=1", "random_rollouts=1", "population=16", "iterations=2", "horizon=5"],
-    "mpc_ensemble": ["rollouts_per_epoch=1", "random_rollouts=1", "population=16", "iterations=2", "horizon=5"],
-    "mpc_value": ["n_cycles=2", "refit_every=1", "population=16", "iterations=2", "horizon=5", "proposals=2",
-                  "side_test=0"],
+    "mpc_mlp": ["rollouts_per_epoch=1", "random_rollouts=1", *SMALL_PLANS],
+    "mpc_ensemble": ["rollouts_per_epoch=1", "random_rollouts=1", *SMALL_PLANS],
+    "mpc_value": ["n_cycles=2", "refit_every=1", *SMALL_PLANS, "proposals=2", "side_test=0"],
     "bc": [f"demos={DEMOS}", "passes=2"],
     "dapg": [f"demos={DEMOS}", "rollouts=1", "bc_epochs=2", "vf_epochs=1"],
     "ddpgfd": [f"demos={DEMOS}", "n_cycles=2", "pretrain_steps=5"],

@@ -11,8 +11,8 @@ def test_a_task_without_a_scripted_expert_is_demonstrated_by_mpc_oracle(tmp_path
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "elsewhere"))  # collect_demos points it at out/
     monkeypatch.setattr(grid, "demo_expert", lambda task: "mpc_oracle")  # as for a Hand task, on cheap Reach
-    monkeypatch.setattr(grid, "ORACLE_EXPERT", ("rollouts_per_epoch=1", "population=8", "horizon=3",
-                                                "iterations=1", "n_test=2", "n_workers=0"))
+    monkeypatch.setattr(grid, "ORACLE_EXPERT", ("rollouts_per_epoch=1", "planner.population=8", "planner.horizon=3",
+                                                "planner.iterations=1", "n_test=2", "n_workers=0"))
     preset = make_grid("g", {"tasks": ["FetchReach"], "agents": ["bc"], "steps": 100, "demo_episodes": 4})
     grid.collect_demos(preset, tmp_path)
     assert (tmp_path / "experts" / "FetchReach__mpc_oracle" / "checkpoint.pt").exists()

@@ -9,6 +9,7 @@ import pytest
 from experiments.grid import _resolve, cells, check_cells, eval_every
 from experiments.presets import PRESETS, make_grid
 from experiments.rows import AIDS, parse_row
+from testbed.config import part, parts
 from testbed.errors import UserError
 
 
@@ -20,7 +21,9 @@ def test_every_cell_of_every_preset_resolves(name):
         run = _resolve(preset, task, row, seed, Path("unused"), 2)
         for override in preset.agent_overrides.get(row, ()):
             key, value = override.split("=", 1)
-            assert str(getattr(run.agent_cfg, key)) == value
+            prefix, dot, sub = key.partition(".")
+            cfg = part(run.agent_cfg, parts(type(run.agent_cfg))[prefix][0]) if dot else run.agent_cfg
+            assert str(getattr(cfg, sub if dot else key)) == value
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
