@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from agents.nets import ACTIVATIONS
-from agents.ppo import ActorCritic, gae, sample_rollouts
+from agents.onpolicy import ActorCritic, gae, sample_rollouts
 from demos import dataset as ds
 from testbed.collect import Collector
 from testbed.config import FRACTION, STEP_SIZE, above, at_least, between, config_class, one_of

@@ -12,11 +12,11 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import numpy as np
-import torch
 
-from agents.her_bc import concat, demo_replay, load_demos
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
-from testbed.config import FRACTION, at_least, config_class
+from agents.samples import Sample, TDTerm, Updated
+from demos.replay import concat, demo_replay, load_demos
+from testbed.config import FRACTION, at_least, config_class, one_of
 from testbed.per import SumTree, importance_weights, sample_slots
 from testbed.tasks import Task
 from testbed.types import Episodes
@@ -29,11 +29,13 @@ class DDPGfDConfig(OffPolicyConfig):
     demos: str = ""
     """Minari dataset id of the demonstrations (required)"""
     n_step: int = 3
-    """steps of the n-step return (1 turns the n-step loss into a second 1-step loss)"""
+    """steps of the second, n-step TD loss (1 turns it into a second 1-step loss)"""
     n_step_weight: Annotated[float, at_least(0)] = 1.0
     """weight of the n-step TD loss beside the 1-step one"""
-    weight_decay: Annotated[float, at_least(0)] = 1e-5
-    """L2 weight decay of actor and critic"""
+    weight_decay: float = 1e-5
+    """L2 weight decay of the actor's and the critic's Adam optimisers"""
+    replay_priority: Annotated[str, one_of("uniform")] = "uniform"
+    """uniform only: ddpgfd draws transitions by its own TD priorities (alpha, beta, eps, eps_demo, lambda_grad)"""
     pretrain_steps: Annotated[int, at_least(0, 1_000_000)] = 1000
     """updates on the demos alone before the first rollout"""
     alpha: Annotated[float, FRACTION] = 0.6
@@ -58,6 +60,8 @@ class DDPGfDConfig(OffPolicyConfig):
 class DDPGfDAgent(OffPolicyAgent):
     """DDPG + HER + prioritised replay with permanent demos, n-step loss, L2, demo pretraining."""
 
+    wants_action_grad = True
+
     def __init__(self, task: Task, cfg: DDPGfDConfig, seed: int = 0) -> None:
         super().__init__(task, cfg, "ddpg", seed)
         episodes = load_demos(task, cfg.demos)
@@ -66,10 +70,6 @@ class DDPGfDAgent(OffPolicyAgent):
         self.tree = SumTree(self.n_demo + self.replay.capacity * task.horizon)
         self.max_priority = 1.0
         self.tree.set(np.arange(self.n_demo), np.full(self.n_demo, self.max_priority))
-        self.actor_opt = torch.optim.Adam(self.nets.actor.parameters(), lr=cfg.lr_actor,
-                                          weight_decay=cfg.weight_decay)
-        self.critic_opt = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.lr_critic,
-                                           weight_decay=cfg.weight_decay)
         self.update_normalisers(episodes)  # the demos count; restored from the checkpoint on resume
 
     def observe(self, episodes: Episodes, worker: int = 0) -> None:
@@ -83,7 +83,9 @@ class DDPGfDAgent(OffPolicyAgent):
     def _held(self) -> int:
         return self.n_demo + self.replay.n_transitions
 
-    def update(self) -> dict[str, float]:
+    def sample_batch(self) -> Sample:
+        """batch_size slots by priority (demo rows first, then the agent's), HER-relabelled, with their
+        importance weights and the n-step target towards the same goals, weighted n_step_weight."""
         cfg, horizon = self.cfg, self.task.horizon
         slots = sample_slots(self.tree, cfg.batch_size, self.rng)
         slots = np.minimum(slots, self._held() - 1)  # a zero-priority leaf is never drawn; this is a guard
@@ -97,37 +99,25 @@ class DDPGfDAgent(OffPolicyAgent):
         order = np.concatenate([slots[is_demo], slots[~is_demo]])
         batch = parts[0][0] if len(parts) == 1 else concat(parts[0][0], parts[1][0])
         ret_n, obs_n, disc_n = (np.concatenate([p[i] for p in parts]) for i in (1, 2, 3))
-        x, x2, a, r = self.tensors(batch)
-        xn = self._inputs(obs_n, batch.goal)
-        y1 = self.td_target(x2, r, self.gamma)
-        yn = self.td_target(xn, torch.from_numpy(ret_n).to(x.device), torch.from_numpy(disc_n).to(x.device))
-        w = torch.from_numpy(importance_weights(self.tree, order, self._held(), cfg.beta)).to(x.device)
-        q = self.nets.critic(x, a)[0]
-        td1 = q - y1
-        critic_loss = (w * (td1**2 + cfg.n_step_weight * (q - yn) ** 2)).mean()
-        self.critic_step(critic_loss)
-        losses = {"critic_loss": critic_loss.detach().item(), "q_mean": q.detach().mean().item(),
-                  "demo_fraction": float(is_demo.mean())}
-        # the priority's actor-gradient term on every update (also those where the actor waits: critic_warmup)
-        pi = self.nets.actor(x)
-        pi_leaf = pi.detach().requires_grad_(True)
-        grad_a = torch.autograd.grad(self.nets.critic(x, pi_leaf)[0].sum(), pi_leaf)[0]
-        grad_sq = (grad_a**2).sum(-1)
-        if self.actor_due():
-            actor_loss = -self.nets.critic(x, pi)[0].mean() + cfg.action_l2 * (pi**2).mean()
-            self.actor_step(actor_loss)
-            losses["actor_loss"] = actor_loss.detach().item()
-        p = td1.detach() ** 2 + cfg.lambda_grad * grad_sq + cfg.eps
-        p = (p.cpu().numpy().astype(np.float64) + cfg.eps_demo * (order < self.n_demo)) ** cfg.alpha
+        weights = importance_weights(self.tree, order, self._held(), cfg.beta)
+        return Sample(batch, self.gamma, weights, (TDTerm(ret_n, obs_n, disc_n, cfg.n_step_weight),), order)
+
+    def after_update(self, done: Updated) -> dict[str, float]:
+        """The rows' new priorities (td^2 + lambda_grad |dQ/da|^2 + eps (+ eps_demo for demo rows))^alpha."""
+        cfg, demo = self.cfg, done.slots < self.n_demo
+        p = done.td**2 + cfg.lambda_grad * (done.action_grad**2).sum(-1) + cfg.eps
+        p = (p.cpu().numpy().astype(np.float64) + cfg.eps_demo * demo) ** cfg.alpha
         self.max_priority = max(self.max_priority, float(p.max()))
-        self.tree.set(order, p)
-        return losses
+        self.tree.set(done.slots, p)
+        return {"demo_fraction": float(demo.mean())}
 
     def pretrain(self) -> None:
-        """Updates on the demos alone (the agent's replay is still empty), targets moved every n_batches."""
+        """Updates on the demos alone (the agent's replay is still empty), targets moved every polyak_every
+        updates, or every n_batches."""
+        every = self.cfg.polyak_every or self.cfg.n_batches
         for i in range(self.cfg.pretrain_steps):
             self.update()
-            if (i + 1) % self.cfg.n_batches == 0:
+            if (i + 1) % every == 0:
                 self.rule.move_targets(self.nets, self.targets, self.cfg.polyak)
 
     def state_dict(self) -> dict[str, Any]:

@@ -17,12 +17,13 @@ import numpy as np
 import torch
 
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
-from demos import dataset as ds
+from agents.samples import Sample
+from demos.replay import concat, demo_replay, load_demos
 from testbed.config import FRACTION, at_least, between, config_class, one_of
 from testbed.errors import UserError
-from testbed.replay import HER_STRATEGIES, EpisodeReplay, HerConfig
+from testbed.replay import HER_STRATEGIES, HerConfig
 from testbed.tasks import Task
-from testbed.types import Batch, Episodes, Starts
+from testbed.types import Starts
 
 
 @config_class
@@ -56,23 +57,6 @@ class HerBCConfig(OffPolicyConfig):
             raise ValueError("her_bc learns from one-step targets: n_step must be 1")
 
 
-def load_demos(task: Task, dataset_id: str) -> Episodes:
-    """Every episode of the dataset (a missing, corrupt or other-task dataset raises UserError)."""
-    return ds.to_episodes(ds.load(dataset_id), task)
-
-
-def demo_replay(task: Task, episodes: Episodes) -> EpisodeReplay:
-    """A replay holding exactly the demo episodes, never overwritten."""
-    replay = EpisodeReplay(episodes.actions.shape[0] * task.horizon, task.horizon, task.obs_dim, task.goal_dim,
-                           task.act_dim)
-    replay.add(episodes)
-    return replay
-
-
-def concat(a: Batch, b: Batch) -> Batch:
-    return Batch(*(np.concatenate([x, y]) for x, y in zip(a, b)))
-
-
 class HerBCAgent(OffPolicyAgent):
     """DDPG + HER + BC loss with Q-filter on a demo batch."""
 
@@ -96,13 +80,13 @@ class HerBCAgent(OffPolicyAgent):
         t = self.rng.integers(0, self.task.horizon, n_envs)
         return Starts(on, self.demo_states[ep, t], self.demos.desired[ep, t].astype(np.float64))
 
-    def sample_batch(self) -> tuple[Batch, float]:
+    def sample_batch(self) -> Sample:
         """batch_size agent transitions (HER-relabelled) followed by demo_batch_size demo transitions (their
         goals relabelled only as demo_her says); one-step targets."""
         cfg = self.cfg
         rl = self.replay.sample(cfg.batch_size, self.her, self.task.reward, self.rng)
         demo = self.demos.sample(cfg.demo_batch_size, self.demo_her, self.task.reward, self.rng)
-        return concat(rl, demo), self.gamma
+        return Sample(concat(rl, demo), self.gamma)
 
     def actor_terms(self, x: torch.Tensor, a: torch.Tensor,
                     loss: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:

@@ -3,6 +3,12 @@
 An epoch is n_cycles x (one rollout of every env + n_batches updates), with the target networks
 moved once per cycle, as in openai/baselines HER. What differs between DDPG, TD3 and SAC lives in a
 small `Rule` (agents/rules.py); the loop, replay, normalisers and checkpoints are shared here.
+
+There is one update, `update_on`: the critic loss sums weighted squared TD errors, one term per target of a
+`Sample`, and the actor loss is the rule's plus the terms a recipe adds. A recipe built on this agent (her_bc,
+ddpgfd, rlpd) changes only its parts: what `sample_batch` draws (rows, importance weights, further n-step
+targets, the rows' replay slots), what `actor_terms` adds, and what `after_update` does with each row's TD
+error (ddpgfd's priorities).
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import torch
 
 from agents.nets import ACTIVATIONS, INIT_NORMS, INITS, one_thread
 from agents.rules import RULES, Nets, target_min
+from agents.samples import Sample, Updated
 from testbed.collect import Collector
 from testbed.config import FRACTION, STEP_SIZE, above, at_least, below, between, config_class, one_of
 from testbed.errors import UserError
@@ -124,6 +131,8 @@ class OffPolicyConfig:
     norm_goals: Annotated[str, one_of("stored", "her")] = "stored"
     """what feeds the normalisers: stored (every stored observation, every desired and achieved goal) or
     her (a HER-sampled batch of each new rollout's transitions, as baselines)"""
+    weight_decay: Annotated[float, at_least(0)] = 0.0
+    """L2 weight decay of the actor's and the critics' Adam optimisers (0: none, baselines)"""
 
 
 def cycles(task: Task, cfg: OffPolicyConfig) -> int:
@@ -151,6 +160,9 @@ def memory_bytes(task: Task, cfg: OffPolicyConfig, n_envs: int) -> int:
 class OffPolicyAgent:
     """A goal-conditioned actor-critic; `rule` picks DDPG, TD3 or SAC."""
 
+    wants_action_grad = False
+    """hand `after_update` the critic's gradient at the actor's actions (ddpgfd's priorities use it)"""
+
     def __init__(self, task: Task, cfg: OffPolicyConfig, rule: str, seed: int = 0) -> None:
         self.task, self.cfg = task, cfg
         self.rule = RULES[rule]()
@@ -168,8 +180,9 @@ class OffPolicyAgent:
         self.nets: Nets = self.rule.make_nets(inp, task.act_dim, hidden, cfg)
         INITS[cfg.init](self.nets)
         self.targets: Nets = copy.deepcopy(self.nets)
-        self.actor_opt = torch.optim.Adam(self.nets.actor.parameters(), lr=cfg.lr_actor)
-        self.critic_opt = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.lr_critic)
+        self.actor_opt = torch.optim.Adam(self.nets.actor.parameters(), lr=cfg.lr_actor, weight_decay=cfg.weight_decay)
+        self.critic_opt = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.lr_critic,
+                                           weight_decay=cfg.weight_decay)
         self.extra_opt = self.rule.make_extra_opt(self.nets, cfg)
         dims = self.replay_dims = (task.horizon, task.obs_dim, task.goal_dim, task.act_dim)
         self.replay = EpisodeReplay(cfg.buffer_size, *dims, cfg.replay_priority) if cfg.workers == 1 else \
@@ -281,37 +294,62 @@ class OffPolicyAgent:
         self.actor_opt.step()
         self.rule.after_actor_step(self.nets, self.extra_opt, extra)
 
-    def sample_batch(self) -> tuple[Batch, float | torch.Tensor]:
+    def sample_batch(self) -> Sample:
         """A HER batch (batch_size from every emulated worker) and the discount of its targets: gamma, or with
         n_step > 1 each row's gamma^steps."""
         n = self.cfg.batch_size * self.cfg.workers
         if self.cfg.n_step == 1:
-            return self.replay.sample(n, self.her, self.task.reward, self.rng), self.gamma
-        b, disc = self.replay.sample_n_step(n, self.her, self.task.reward, self.rng, self.cfg.n_step, self.gamma)
-        return b, torch.from_numpy(disc).to(self.device)
+            return Sample(self.replay.sample(n, self.her, self.task.reward, self.rng), self.gamma)
+        return Sample(*self.replay.sample_n_step(n, self.her, self.task.reward, self.rng, self.cfg.n_step, self.gamma))
 
     def update(self) -> dict[str, float]:
         """One gradient step on a sampled batch; returns losses."""
-        return self.update_on(*self.sample_batch())
+        return self.update_on(self.sample_batch())
 
-    def update_on(self, b: Batch, discount: float | torch.Tensor) -> dict[str, float]:
-        """One gradient step of the critic(s) and, when due, the actor on batch b; returns losses."""
-        x, x2, a, r = self.tensors(b)
-        y = self.td_target(x2, r, discount)
-        q = self.nets.critic(x, a)
-        critic_loss = ((q - y.unsqueeze(0)) ** 2).mean(dim=1).sum()
+    def update_on(self, s: Sample) -> dict[str, float]:
+        """One gradient step of the critic(s) and, when due, the actor on sample s; returns losses (with what
+        `after_update` adds). The critic loss, summed over critics, is the mean over rows of
+        weights * sum over targets of weight_k * (Q(x, a) - y_k)^2."""
+        x, x2, a, r = self.tensors(s.batch)
+        targets = [(1.0, self.td_target(x2, r, self.on_device(s.discount)))]
+        for term in s.more:
+            y = self.td_target(self._inputs(term.next_obs, s.batch.goal), self.on_device(term.reward),
+                               self.on_device(term.discount))
+            targets.append((term.weight, y))
+        q = self.nets.critic(x, a)  # (n critics, N)
+        errors = sum(weight * (q - y.unsqueeze(0)) ** 2 for weight, y in targets)
+        if s.weights is not None:
+            errors = self.on_device(s.weights) * errors
+        critic_loss = errors.mean(dim=1).sum()
         actor_due, grads = self.actor_due(), None
         if actor_due and self.cfg.same_params:  # the actor's loss through the critic before its step
             actor_loss, extra, logged = self.actor_loss(x, a)
             grads = torch.autograd.grad(actor_loss, list(self.nets.actor.parameters()))
         self.critic_step(critic_loss)
         losses = {"critic_loss": critic_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item()}
+        action_grad = self.action_grad(x) if self.wants_action_grad else None
         if actor_due:
             if grads is None:
                 actor_loss, extra, logged = self.actor_loss(x, a)
             self.actor_step(actor_loss, extra, grads)
             losses |= logged
-        return losses
+        return losses | self.after_update(Updated(s.slots, (q[0] - targets[0][1]).detach(), action_grad))
+
+    def on_device(self, v: float | np.ndarray) -> float | torch.Tensor:
+        """A per-row array (N,) as a tensor on the agent's device; a float stays a float."""
+        return v if isinstance(v, float) else torch.from_numpy(v).to(self.device)
+
+    def action_grad(self, x: torch.Tensor) -> torch.Tensor:
+        """dQ/da of the first critic at the actor's deterministic actions on inputs x (N, X). -> (N, A)"""
+        with torch.no_grad():
+            pi = self.rule.act(self.nets, x, False)
+        pi.requires_grad_(True)
+        return torch.autograd.grad(self.nets.critic(x, pi)[0].sum(), pi)[0]
+
+    def after_update(self, done: Updated) -> dict[str, float]:
+        """A hook after every update, on what it saw of each row (ddpgfd sets its priorities here); returns
+        more to log. Nothing here."""
+        return {}
 
     def actor_loss(self, x: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, Any, dict[str, float]]:
         """The actor's whole loss on the batch's inputs x (N, X) and actions a (N, A): the rule's (with the

@@ -12,14 +12,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-import torch
-
-from agents.her_bc import concat, demo_replay, load_demos
 from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.samples import Sample
+from demos.replay import concat, demo_replay, load_demos
 from testbed.config import Range, config_class, one_of
 from testbed.replay import HER_STRATEGIES, HerConfig
 from testbed.tasks import Task
-from testbed.types import Batch
 
 
 @config_class
@@ -58,8 +56,10 @@ class RLPDAgent(OffPolicyAgent):
         self.demo_her = HerConfig(cfg.demo_her, cfg.her_k)
         self.update_normalisers(episodes)  # the demos count; restored from the checkpoint on resume
 
-    def sample_batch(self) -> tuple[Batch, float | torch.Tensor]:
+    def sample_batch(self) -> Sample:
+        """batch_size rows: the agent's own (HER-relabelled), then demo_fraction of them from the demos (their
+        goals relabelled as demo_her says); one-step targets."""
         n_demo = int(round(self.cfg.batch_size * self.cfg.demo_fraction))
         own = self.replay.sample(self.cfg.batch_size - n_demo, self.her, self.task.reward, self.rng)
         demo = self.demos.sample(n_demo, self.demo_her, self.task.reward, self.rng)
-        return concat(own, demo), self.gamma
+        return Sample(concat(own, demo), self.gamma)
