@@ -111,7 +111,6 @@ class MPCAgent:
         self.data: list[Episodes] = []
         self.fitted = self.on_states  # the simulator needs no fitting
         self.epoch = 0
-        self._t = 0  # steps into the current rollout: planners restart with every episode
 
     @property
     def movable(self) -> bool:
@@ -124,8 +123,7 @@ class MPCAgent:
 
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
         b = obs["desired_goal"].shape[0]
-        episode_start = self._t % self.task.horizon == 0
-        self._t += 1
+        episode_start = bool(obs["step"][0] == 0) if "step" in obs else False
         if not self.fitted:
             return self.rng.uniform(-1.0, 1.0, (b, self.task.act_dim)).astype(np.float32)
         if len(self.planners) != b:

@@ -102,7 +102,6 @@ class MPCValueAgent(OffPolicyAgent):
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.fitted = False
         self.cycles = 0
-        self._t = 0  # steps into the current rollout: planners restart with every episode
         self.seed = seed
 
     def to_device(self, device: str) -> None:
@@ -118,8 +117,7 @@ class MPCValueAgent(OffPolicyAgent):
 
     def act_with(self, obs: Obs, explore: bool, plan: bool) -> np.ndarray:
         b = obs["desired_goal"].shape[0]
-        episode_start = self._t % self.task.horizon == 0
-        self._t += 1
+        episode_start = bool(obs["step"][0] == 0) if "step" in obs else False
         if not self.fitted or not plan:
             return super().act(obs, explore=explore)
         if len(self.planners) != b:

@@ -248,6 +248,7 @@ class Collector:
             obs[:, t], ach[:, t], des[:, t] = o["observation"], o["achieved_goal"], o["desired_goal"]
             if states is not None:
                 states[:, t] = a_shared["state"]
+            o["step"] = np.full(b, t)  # steps into the episode: 0 tells the policy an episode starts
             action = np.clip(np.asarray(policy(o), np.float32), -1.0, 1.0)
             act[:, t] = action
             a_shared["action"][:] = action

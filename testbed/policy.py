@@ -52,12 +52,15 @@ class Policy:
     agent: Any
     config: dict[str, Any]
 
-    def predict(self, obs: Mapping[str, Any], deterministic: bool = True) -> np.ndarray:
+    def predict(self, obs: Mapping[str, Any], deterministic: bool = True, episode_start: bool = False) -> np.ndarray:
+        """episode_start: this observation is an episode's first (a planning agent forgets its last plan)."""
         missing = [k for k in KEYS if k not in obs]
         if missing:
             raise UserError(f"predict takes a goal observation with {', '.join(KEYS)}; missing {', '.join(missing)}")
         single = np.ndim(obs["observation"]) == 1
         batch = {k: np.asarray(obs[k], np.float64)[None] if single else np.asarray(obs[k], np.float64) for k in KEYS}
+        if episode_start:
+            batch["step"] = np.zeros(len(batch["observation"]), np.int64)
         action = np.asarray(self.agent.act(batch, explore=not deterministic), np.float32)
         return action[0] if single else action
 

@@ -76,7 +76,9 @@ class Agent(Protocol):
     """What the training loop (testbed/loop.py) asks of every learner an AgentSpec makes.
 
     obs is a batch of goal observations: {"observation": (B, D), "achieved_goal": (B, G), "desired_goal":
-    (B, G)} float32, plus "state" (B, S) float64 where the spec says needs_states. learn() runs epochs on the
+    (B, G)} float32, plus "state" (B, S) float64 where the spec says needs_states, and from the collector
+    "step" (B,) int, the steps into the episode (0 where one starts: an agent that keeps state per episode,
+    as a planner's warm start, restarts it there; absent in a bare predict(obs)). learn() runs epochs on the
     collector until the budget says stop, yielding one EpochStats per epoch; the loop tests, checkpoints
     (state_dict) and logs between them. load_state_dict restores what state_dict gave, exactly enough that a
     resumed run repeats what an uninterrupted one does."""

@@ -90,3 +90,20 @@ def test_a_rollout_can_start_from_recorded_states_and_goals():
         np.testing.assert_allclose(ep.desired[i, 0], rec.desired[i, t], atol=1e-6)
         np.testing.assert_allclose(ep.obs[i, 1:5], rec.obs[i, t + 1:t + 5], atol=1e-5)  # same actions, same path
     np.testing.assert_allclose(ep.obs[1, 0], rec.obs[1, 0], atol=1e-6)  # a plain reset from the same seed
+
+
+def test_the_policy_is_told_where_each_episode_starts():
+    """obs["step"]: the steps into the episode, 0 at its start (a planner restarts its warm start there)."""
+    task = TASKS["FetchReach"]
+    seen = []
+
+    def policy(o):
+        seen.append(o["step"].copy())
+        return np.zeros((o["observation"].shape[0], task.act_dim))
+
+    with Collector(task, n_envs=2, n_workers=0, seed=1) as c:
+        c.rollout(policy)
+        c.rollout(policy, stream="test")
+    steps = np.array(seen)
+    assert steps.shape == (2 * task.horizon, 2)
+    np.testing.assert_array_equal(steps[:, 0], np.tile(np.arange(task.horizon), 2))
