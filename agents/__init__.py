@@ -1,6 +1,7 @@
 """Learners that act in an env. Importing this package registers them in testbed.registry.AGENTS."""
 
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 from agents import dapg, memory, mpc, offpolicy, ppo
@@ -14,6 +15,7 @@ from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
 from agents.pilco import PILCO_SPEC
 from agents.ppo import PPOAgent, PPOConfig
 from agents.rlpd import RLPDAgent, RLPDConfig
+from agents.rules import check_reads
 from testbed.config import config_class
 from testbed.registry import AGENTS, AgentSpec, register_agent
 
@@ -76,6 +78,13 @@ MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "
 """what each agent holds once built and full, checked before a run starts (pilco's GP: not estimated)"""
 for _name, _memory in MEMORY.items():
     register_agent(replace(AGENTS[_name], memory=_memory))
+
+RULE_OF = {"ddpg": "ddpg", "ddpg_her": "ddpg", "td3_her": "td3", "sac_her": "sac", "her_bc": "ddpg", "ddpgfd": "ddpg",
+           "rlpd": "sac"}
+"""the learning rule of each off-policy agent (mpc_value's is its `rule` setting)"""
+for _name, _rule in RULE_OF.items():
+    register_agent(replace(AGENTS[_name], check=partial(check_reads, _rule)))
+register_agent(replace(AGENTS["mpc_value"], check=lambda cfg: check_reads(cfg.rule, cfg)))
 
 MOVABLE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "ppo", "bc", "dapg", "mpc_mlp",
            "mpc_ensemble", "mpc_value")

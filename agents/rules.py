@@ -6,6 +6,7 @@ x is the normalised (obs, goal) input (B, X); actions are (B, A) in [-1, 1].
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Protocol
 
 import torch
@@ -25,6 +26,8 @@ class Nets(nn.Module):
 
 
 class Rule(Protocol):
+    reads: frozenset[str]
+    """the rule-specific settings (RULE_FIELDS) this rule reads; the others it must refuse"""
     baselines_noise: bool
     """explore with baselines' Gaussian + uniformly random actions (else the rule's own sampling)"""
     bounded_targets: bool
@@ -45,6 +48,7 @@ class Rule(Protocol):
 class DDPG:
     """Deterministic actor, one critic, targets for both (Lillicrap et al.; baselines HER)."""
 
+    reads = frozenset({"action_l2", "random_eps", "noise_eps", "clip_target"})
     baselines_noise = True
     bounded_targets = True
     n_critics = 1
@@ -114,6 +118,7 @@ class TD3(DDPG):
     """Twin critics with the minimum in the target, target-action smoothing, delayed actor (Fujimoto et al.).
     With n_critics > 2 an ensemble (REDQ): the target's minimum is over min_over random members."""
 
+    reads = DDPG.reads | {"policy_delay", "target_noise", "target_noise_clip"}
     n_critics = 2
     ensembles = True
 
@@ -134,6 +139,7 @@ class SAC:
     """Squashed-Gaussian actor, twin critics, entropy temperature tuned to -|A| (Haarnoja et al.). With
     n_critics > 2 an ensemble (REDQ): min over min_over random members in the target, the mean for the actor."""
 
+    reads = frozenset({"init_alpha"})
     baselines_noise = False
     bounded_targets = False
     """the entropy bonus -alpha * log pi can lift a soft value above the rewards' range (or below it)"""
@@ -175,3 +181,15 @@ class SAC:
 
 
 RULES: dict[str, type] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
+RULE_FIELDS = frozenset().union(*(r.reads for r in RULES.values()))
+"""settings that only some rules read (exploration noise, TD3's smoothing and delay, SAC's temperature)"""
+
+
+def check_reads(name: str, cfg: Any) -> None:
+    """UserError naming a rule-specific setting that cfg sets (away from its default) and rule `name` never
+    reads: accepted, it would change nothing."""
+    defaults = {f.name: f.default for f in dataclasses.fields(cfg)}
+    for field in sorted(RULE_FIELDS - RULES[name].reads):
+        if getattr(cfg, field) != defaults[field]:
+            readers = ", ".join(n for n, r in RULES.items() if field in r.reads)
+            raise UserError(f"{field}={getattr(cfg, field)}: {name} does not read it (only {readers}); drop it")

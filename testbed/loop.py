@@ -160,8 +160,10 @@ def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], bu
         grasp.check_task(task, train_cfg.grasp_starts)  # refused before the run folder is written
     except ValueError as e:
         raise UserError(str(e)) from None
-    return Run(task, spec, seed, train_cfg, build(spec.config_cls, parts["agent"], agent_name), budget, run_dir,
-               settings=choice, settings_applied=tuple(shipped))
+    agent_cfg = build(spec.config_cls, parts["agent"], agent_name)
+    spec.check(agent_cfg)
+    return Run(task, spec, seed, train_cfg, agent_cfg, budget, run_dir, settings=choice,
+               settings_applied=tuple(shipped))
 
 
 def from_run_dir(run_dir: Path) -> Run:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import copy
+import dataclasses
 import importlib
 import pkgutil
 from pathlib import Path
@@ -234,3 +235,28 @@ def test_weight_decay_is_a_setting_of_the_shared_optimisers():
     assert [g["weight_decay"] for g in plain.actor_opt.param_groups + plain.critic_opt.param_groups] == [0.0, 0.0]
     assert [g["weight_decay"] for g in decayed.actor_opt.param_groups + decayed.critic_opt.param_groups] == [0.1, 0.1]
     assert fd.DDPGfDConfig(demos="x").weight_decay == 1e-5
+
+
+@pytest.mark.parametrize("agent", ["ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "mpc_value"])
+def test_a_setting_only_another_rule_reads_is_refused_not_ignored(agent, tmp_path):
+    """Every off-policy agent takes all the family's fields; those its rule never reads (TD3's smoothing on
+    DDPG, exploration noise on SAC, ...) are refused when set, the rest accepted."""
+    from agents.rules import RULE_FIELDS, RULES
+    from testbed.loop import resolve
+    from testbed.registry import AGENTS
+    from testbed.types import Budget
+
+    spec = AGENTS[agent]
+    needs = ["demos=x"] if spec.takes_demos else []
+    rule = resolve("FetchReach", agent, 0, needs, Budget(epochs=1), tmp_path).agent_cfg
+    name = getattr(rule, "rule", {"td3_her": "td3", "sac_her": "sac", "rlpd": "sac"}.get(agent, "ddpg"))
+    defaults = {f.name: f.default for f in dataclasses.fields(spec.config_cls)}
+    for field in sorted(RULE_FIELDS):
+        other = defaults[field] * 2 + 0.05 if isinstance(defaults[field], float) else \
+            (not defaults[field]) if isinstance(defaults[field], bool) else defaults[field] + 1
+        given = [*needs, f"{field}={str(other).lower()}"]
+        if field in RULES[name].reads:
+            resolve("FetchReach", agent, 0, given, Budget(epochs=1), tmp_path)
+        else:
+            with pytest.raises(UserError, match=f"{field}=.*{name} does not read it"):
+                resolve("FetchReach", agent, 0, given, Budget(epochs=1), tmp_path)
