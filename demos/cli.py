@@ -61,6 +61,7 @@ def collect(
     policy, name = _expert(t, expert)
     dataset_id = dataset_id or ds.default_id(t, name)
     ds.check_store()  # before collecting, not after
+    ds.drop_leftovers()  # of a killed collect, even one killed after its dataset was moved into place
     ds.refuse_existing(dataset_id)
     rng = np.random.default_rng([seed, 3])
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from testbed.collect import STATE_SPEC, clear_warm_start
 from testbed.errors import UserError
-from testbed.stopping import unwinding
+from testbed.stopping import pid_alive, unwinding
 from testbed.tasks import Task
 from testbed.types import Episodes
 
@@ -163,6 +163,7 @@ lists no hidden folder, so a killed write's leftover is never shown as a dataset
 def staging_store() -> Iterator[Path]:
     """A private hidden store beside the real one; MINARI_DATASETS_PATH points there inside the block."""
     root = Path(datasets_path())
+    drop_leftovers()
     try:
         root.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f"{STAGING}{os.getpid()}-", dir=root))
@@ -189,7 +190,7 @@ def publish(staging: Path, dataset_id: str) -> None:
     (root / namespace).mkdir(parents=True, exist_ok=True)
     meta = "namespace_metadata.json"
     if (staging / namespace / meta).exists() and not (root / namespace / meta).exists():
-        shutil.copy2(staging / namespace / meta, root / namespace / meta)
+        os.rename(staging / namespace / meta, root / namespace / meta)  # moved whole: a kill leaves no half file
     try:
         os.rename(src, dst)  # fails if dst exists and is not empty: never overwritten
     except OSError:
@@ -203,9 +204,16 @@ def leftovers() -> list[Path]:
     out = []
     for p in root.glob(f"{STAGING}*") if root.is_dir() else []:
         pid = p.name.removeprefix(STAGING).split("-", 1)[0]
-        if not (pid.isdigit() and Path(f"/proc/{pid}").exists()):
+        if not (pid.isdigit() and pid_alive(int(pid))):
             out.append(p)
     return out
+
+
+def drop_leftovers() -> None:
+    """Delete the staging folders of killed writes (a SIGKILL runs no finally block, so the next write, or
+    the next `demos collect`, clears what one left)."""
+    for left in leftovers():
+        shutil.rmtree(left, ignore_errors=True)
 
 
 def unlisted() -> list[str]:

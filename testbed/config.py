@@ -168,8 +168,9 @@ def check_declared(cfg: Any) -> None:
             shown = _num(value) if isinstance(value, int | float) and math.isfinite(value) else repr(value)
             if isinstance(rule, OneOf):
                 raise ValueError(f"{name} must be one of {rule}, got {shown}")
-            raise ValueError(f"{name} must be {'in ' if rule.lo is not None and rule.hi is not None else ''}{rule}, "
-                             f"got {shown}")
+            finite = "a finite number " if isinstance(value, float) and not math.isfinite(value) else ""
+            where = "in " if rule.lo is not None and rule.hi is not None else ""
+            raise ValueError(f"{name} must be {finite}{where}{rule}, got {shown}")
 
 
 def part(cfg: Any, name: str) -> Any:

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from testbed.errors import UserError
+from testbed.stopping import pid_alive
 
 METRIC_COLUMNS = ["epoch", "env_steps", "wall_s", "cpu_s", "test_success_rate", "test_return", "train_success_rate"]
 """The fixed leading columns; train_return and the agent's losses follow in name order."""
@@ -49,7 +50,8 @@ LOCK = ".lock"
 def hold(run_dir: Path, what: str = "run folder") -> Iterator[None]:
     """Hold run_dir's exclusive lock for the block; a second writer gets a UserError at once.
 
-    The lock is the kernel's (flock), so it dies with its process: a killed run leaves nothing to clean."""
+    The lock is the kernel's (flock), so it dies with its process; the temp files of atomic writes a killed
+    writer left in run_dir are removed once the lock is held (drop_stale_temps)."""
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         fd = os.open(run_dir / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
@@ -64,9 +66,20 @@ def hold(run_dir: Path, what: str = "run folder") -> Iterator[None]:
                             "wait for it to finish or stop it") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
+        drop_stale_temps(run_dir)
         yield
     finally:
         os.close(fd)  # releases the lock
+
+
+def drop_stale_temps(folder: Path) -> None:
+    """Remove the temp files atomic() left in folder for processes that are gone: a SIGKILL runs no finally
+    block, so a write it cut short leaves its `<name>.<pid>.tmp` behind. A live process's temp file stays."""
+    for tmp in folder.glob("*.*.tmp"):
+        pid = tmp.name.rsplit(".", 2)[1]
+        if pid.isdigit() and not pid_alive(int(pid)):
+            with contextlib.suppress(OSError):  # one that cannot be removed stays; the run goes on
+                tmp.unlink()
 
 
 @contextlib.contextmanager

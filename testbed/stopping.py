@@ -16,6 +16,18 @@ import signal
 from collections.abc import Iterator
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this pid exists (signal 0 asks without sending; any POSIX system), e.g. the
+    writer whose pid names a temp file or a staging folder: one that is gone was killed mid-write."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, owned by someone else
+        return True
+    return True
+
+
 def stop_now(signum: int, frame: object) -> None:
     """Nothing is being written: say so and exit 130 at once."""
     os.write(2, b"interrupted\n")

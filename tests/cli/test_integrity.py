@@ -111,8 +111,8 @@ def test_a_dataset_corrupted_after_its_first_episode_is_named_not_used(tmp_path)
 
 @pytest.mark.parametrize("setting, needle", [
     ("lr_critic=inf", "lr_critic must be a finite number"), ("action_l2=nan", "action_l2 must be a finite"),
-    ("her_k=nan", "her_k must be a finite"), ("lr_actor=0", "lr_actor is a learning rate, in (0, 1]"),
-    ("lr_critic=3", "in (0, 1]; got 3"), ("noise_eps=-1", "noise_eps must be >= 0"), ("device=cuda", "device"),
+    ("her_k=nan", "her_k must be a finite"), ("lr_actor=0", "lr_actor must be in (0, 1], got 0"),
+    ("lr_critic=3", "in (0, 1], got 3"), ("noise_eps=-1", "noise_eps must be >= 0"), ("device=cuda", "device"),
 ])
 def test_non_finite_and_out_of_range_settings(setting, needle, tmp_path):
     _assert_clean_error(cli("train", *B, "--epochs", "1", "--out", str(tmp_path / "r"), setting), needle)
@@ -212,7 +212,7 @@ def test_outputs_are_checked_before_the_work(tmp_path):
         assert "test success" not in res.stdout  # refused before evaluating
     _assert_clean_error(cli("train", *B, "--epochs", "1", "--out", str(tmp_path / ("x" * 300))), "too long")
     _assert_clean_error(cli("train", *B, "--epochs", "1", "buffer_size=1e12", cwd=tmp_path),  # no --out: runs/ here
-                        "buffer_size must be <=")
+                        "buffer_size must be in [1, 100,000,000]")
     import os
 
     locked = tmp_path / "ro"
