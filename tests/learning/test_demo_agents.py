@@ -25,14 +25,14 @@ def _run(agent: str, root: Path, epochs: int, *overrides: str) -> list[dict]:
     return train(run)
 
 
-def test_her_bc_learns_pick_and_place_faster_than_ddpg_her(pnp_demos):
-    # 5,000 env steps each, same seed: far too few for ddpg_her, enough for the demos to show
-    # (bench/demos_pickandplace.py, seed 0: her_bc 0.9 at 5,000; 3,000 steps proved too few to tell apart
-    # reliably: 0.6 at 2,000 once, 0.3 in another draw of the same seed's trajectories)
+def test_her_bc_lifts_in_pick_and_place_within_5000_env_steps(pnp_demos):
+    """her_bc with 100 scripted demos succeeds on FetchPickAndPlace within 5,000 env steps; ddpg_her from
+    scratch takes hundreds of thousands to lift at all (bench/RESULTS.md, chapter 1: best 0.80 in 1M without
+    grasped starts). This test ran ddpg_her beside it until 2026-12-18; that half moved out for the suite's
+    time (bench/demos_pickandplace.py runs both)."""
+    # 3,000 steps proved too few to be reliable: 0.6 at 2,000 once, 0.3 in another draw of the same seed
     with_demos = [r["test_success_rate"] for r in _run("her_bc", pnp_demos, 5)]
-    alone = [r["test_success_rate"] for r in _run("ddpg_her", pnp_demos, 5)]
-    assert max(with_demos) >= 0.5, (with_demos, alone)
-    assert np.mean(with_demos) >= np.mean(alone) + 0.15, (with_demos, alone)  # more success per env step
+    assert max(with_demos) >= 0.5 and np.mean(with_demos) >= 0.25, with_demos
 
 
 def test_ddpgfd_pretrains_on_demos_and_keeps_sampling_them(pnp_demos):
