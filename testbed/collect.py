@@ -16,6 +16,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from testbed.errors import WorkerDied
 from testbed.fastenv import speed_up
 from testbed.grasp import check_task, grasp
 from testbed.tasks import Task, make_gym_env
@@ -130,7 +131,11 @@ def _wait(conn: Any, spin: float = SPIN_S) -> Any:
 def _worker(task: Task, lo: int, hi: int, raw: dict[str, Any], n: int, n_state: int, conn: Any) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     group = _EnvGroup(task, lo, hi, _Shared(task, n, raw=raw, n_state=n_state))
-    conn.send("ready")
+    try:
+        conn.send("ready")
+    except OSError:  # the main process died while this worker started (BrokenPipeError): leave quietly
+        group.close()
+        return
     spin = SPIN_S
     while True:
         start = time.perf_counter()
@@ -190,12 +195,15 @@ class Collector:
             self._receive(i)
 
     def _receive(self, i: int) -> Any:
-        """Worker i's reply; a RuntimeError naming its exit code if it died instead of answering."""
+        """Worker i's reply; a WorkerDied naming how it ended if it died instead of answering."""
         try:
             return _wait(self._conns[i])
         except (EOFError, ConnectionResetError):
             self._procs[i].join(timeout=5)
-            raise RuntimeError(f"collector worker {i} died (exit code {self._procs[i].exitcode})") from None
+            code = self._procs[i].exitcode
+            how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+            raise WorkerDied(f"collector worker {i} died ({how}); what it was collecting is lost: run the "
+                             "command again to go on") from None
 
     def _call(self, cmd: str, *arg: Any) -> None:
         for i, conn in enumerate(self._conns):

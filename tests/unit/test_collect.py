@@ -61,7 +61,9 @@ def test_a_dead_worker_is_an_error_not_a_hang():
     try:
         os.kill(c._procs[0].pid, signal.SIGKILL)
         c._procs[0].join(timeout=5)
-        with pytest.raises(RuntimeError, match="worker 0 died"):
+        from testbed.errors import WorkerDied
+
+        with pytest.raises(WorkerDied, match=r"worker 0 died \(killed by signal 9\); .* run the command again"):
             c.rollout(lambda o: np.zeros((2, 4), np.float32))
     finally:
         c.close()
