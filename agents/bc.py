@@ -20,7 +20,7 @@ from torch import nn
 from agents.nets import ACTIVATIONS, mlp
 from demos import dataset as ds
 from testbed.collect import Collector
-from testbed.config import STEP_SIZE, Range, between, config_class, one_of
+from testbed.config import LAYERS, STEP_SIZE, UNITS, Range, between, config_class, one_of
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
@@ -42,9 +42,9 @@ class BCConfig:
     """transitions per gradient step"""
     lr: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate"""
-    hidden: Annotated[int, between(1, 16_384)] = 256
+    hidden: Annotated[int, UNITS] = 256
     """units per hidden layer"""
-    layers: Annotated[int, between(1, 64)] = 3
+    layers: Annotated[int, LAYERS] = 3
     """hidden layers"""
     activation: Annotated[str, one_of(*ACTIVATIONS)] = "relu"
     """relu or tanh between hidden layers (tanh to fine-tune the policy with ppo: --init-from)"""

@@ -27,7 +27,7 @@ from agents.nets import ACTIVATIONS
 from agents.onpolicy import ActorCritic, gae, sample_rollouts
 from demos import dataset as ds
 from testbed.collect import Collector
-from testbed.config import FRACTION, STEP_SIZE, above, at_least, between, config_class, one_of
+from testbed.config import FRACTION, LAYERS, STEP_SIZE, UNITS, above, at_least, between, config_class, one_of
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
@@ -67,9 +67,9 @@ class DAPGConfig:
     """demo pairs per behaviour-cloning step"""
     bc_lr: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate of the behaviour cloning"""
-    hidden: Annotated[int, between(1, 16_384)] = 256
+    hidden: Annotated[int, UNITS] = 256
     """units per hidden layer (policy and value); bc's size: 2 x 64 clones FetchPush's expert too poorly"""
-    layers: Annotated[int, between(1, 64)] = 3
+    layers: Annotated[int, LAYERS] = 3
     """hidden layers"""
     activation: Annotated[str, one_of(*ACTIVATIONS)] = "tanh"
     """tanh or relu between hidden layers"""

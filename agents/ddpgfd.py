@@ -50,7 +50,6 @@ class DDPGfDConfig(OffPolicyConfig):
     """weight of the actor-gradient term |grad_a Q|^2 in the priority"""
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if not self.demos:
             raise ValueError("ddpgfd needs a dataset: --demos ID (see `testbed demos list`)")
         if self.workers != 1:

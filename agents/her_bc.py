@@ -48,7 +48,6 @@ class HerBCConfig(OffPolicyConfig):
     demo, restored with mj_setState) pursuing that demo's goal (Nair et al.); test episodes never do"""
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if not self.demos:
             raise ValueError(f"{type(self).__name__} needs a dataset: --demos ID (see `testbed demos list`)")
         if self.workers != 1:

@@ -24,7 +24,7 @@ from agents.nets import ACTIVATIONS, INIT_NORMS, INITS, one_thread
 from agents.rules import RULES, Nets, target_min
 from agents.samples import Sample, Updated
 from testbed.collect import Collector
-from testbed.config import FRACTION, STEP_SIZE, above, at_least, below, between, config_class, one_of
+from testbed.config import FRACTION, LAYERS, STEP_SIZE, UNITS, above, at_least, below, between, config_class, one_of
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.replay import HER_STRATEGIES, PRIORITIES, EpisodeReplay, HerConfig, WorkerReplays
@@ -62,9 +62,9 @@ class OffPolicyConfig:
     """Adam learning rate of the actor"""
     lr_critic: Annotated[float, STEP_SIZE] = 1e-3
     """Adam learning rate of the critic(s)"""
-    hidden: Annotated[int, between(1, 16_384)] = 256
+    hidden: Annotated[int, UNITS] = 256
     """units per hidden layer"""
-    layers: Annotated[int, between(1, 64)] = 3
+    layers: Annotated[int, LAYERS] = 3
     """hidden layers per network"""
     activation: Annotated[str, one_of(*ACTIVATIONS)] = "relu"
     """relu or tanh between the actor's hidden layers (critics use relu)"""

@@ -16,7 +16,7 @@ from torch import nn
 from agents.nets import ACTIVATIONS, INIT_NORMS, one_thread
 from agents.onpolicy import ActorCritic, gae, sample_rollouts
 from testbed.collect import Collector
-from testbed.config import FRACTION, STEP_SIZE, above, at_least, between, config_class, one_of
+from testbed.config import FRACTION, LAYERS, STEP_SIZE, UNITS, above, at_least, between, config_class, one_of
 from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
@@ -43,9 +43,9 @@ class PPOConfig:
     """clip range of the probability ratio"""
     lr: Annotated[float, STEP_SIZE] = 3e-4
     """Adam learning rate (policy and value)"""
-    hidden: Annotated[int, between(1, 16_384)] = 64
+    hidden: Annotated[int, UNITS] = 64
     """units per hidden layer"""
-    layers: Annotated[int, between(1, 64)] = 2
+    layers: Annotated[int, LAYERS] = 2
     """hidden layers"""
     vf_coef: Annotated[float, above(0)] = 0.5
     """weight of the value loss"""

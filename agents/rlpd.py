@@ -38,7 +38,6 @@ class RLPDConfig(OffPolicyConfig):
     n_batches: int = 100
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if not self.demos:
             raise ValueError("rlpd needs a dataset: --demos ID (see `testbed demos list`)")
         if self.workers != 1 or self.n_step != 1:

@@ -16,7 +16,6 @@ import inspect
 import math
 import textwrap
 import typing
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -131,6 +130,10 @@ FRACTION = Range(0.0, 1.0)
 """[0, 1]: a probability or a share"""
 STEP_SIZE = Range(0.0, 1.0, lo_open=True)
 """(0, 1]: a learning rate, which every optimiser here takes"""
+UNITS = Range(1, 16_384)
+"""units per hidden layer of a network (64 layers of 16,384 float32 units hold ~69 GB of weights)"""
+LAYERS = Range(1, 64)
+"""hidden layers of a network"""
 
 
 def _num(x: float) -> str:
@@ -186,17 +189,20 @@ def parts(cls: type) -> dict[str, tuple[str, Part]]:
 
 
 def config_class(cls: type) -> type:
-    """@dataclass(frozen=True) whose instances check every declared rule (check_declared) before the
-    class's own __post_init__, which is left the relations between fields."""
-    inherited = getattr(cls, "__post_init__", None)
-    own: Callable[[Any], None] | None = cls.__dict__.get("__post_init__", getattr(inherited, "relations", inherited))
+    """@dataclass(frozen=True) whose instances check every declared rule (check_declared) once, then run the
+    relations between fields: the `__post_init__` each class of the config's MRO defines itself, base first
+    (a subclass's does not call its base's)."""
+    own = cls.__dict__.get("__post_init__")
+    if own is not None:
+        cls._relations = own  # type: ignore[attr-defined]
 
     def __post_init__(self: Any) -> None:
         check_declared(self)
-        if own is not None:
-            own(self)
+        for klass in reversed(type(self).__mro__):
+            relations = klass.__dict__.get("_relations")
+            if relations is not None:
+                relations(self)
 
-    __post_init__.relations = own  # type: ignore[attr-defined]
     cls.__post_init__ = __post_init__  # type: ignore[attr-defined]
     return dataclass(frozen=True)(cls)
 
@@ -267,8 +273,9 @@ def split_overrides(pairs: list[str], classes: dict[str, type]) -> dict[str, dic
                 out[label][name] = _coerce(text, types[name], name)
                 break
             prefix, dot, sub = name.partition(".")
-            if dot and prefix in parts(cls):
-                field, rule = parts(cls)[prefix]
+            found = parts(cls).get(prefix) if dot else None
+            if found is not None:
+                field, rule = found
                 sub_types = rule.fields()
                 if sub not in sub_types:
                     raise UserError(f"unknown setting {name!r}; {prefix} settings: {', '.join(sorted(sub_types))}")

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from testbed.config import STEP_SIZE, above, at_least, below, between, config_class, one_of
+from testbed.config import LAYERS, STEP_SIZE, above, at_least, below, between, config_class, one_of
 from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
 from world_models.common import (
@@ -74,7 +74,7 @@ class EnsembleConfig:
     """members used for prediction: the best by validation MSE, at most members"""
     hidden: Annotated[int, between(1, 4_096)] = 200
     """units per hidden layer"""
-    layers: Annotated[int, between(1, 64)] = 3
+    layers: Annotated[int, LAYERS] = 3
     """hidden layers"""
     activation: Annotated[str, one_of(*_ACT)] = "silu"
     """hidden activation: silu (swish), relu or tanh"""

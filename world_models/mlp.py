@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from testbed.config import STEP_SIZE, above, at_least, below, between, config_class, one_of
+from testbed.config import LAYERS, STEP_SIZE, UNITS, above, at_least, below, between, config_class, one_of
 from testbed.protocols import FitStats, Transitions
 from testbed.tasks import Task
 from world_models.common import (
@@ -36,9 +36,9 @@ from world_models.normalize import Standardizer, carry_over
 class MLPConfig:
     """Hyper-parameters of the deterministic MLP model."""
 
-    hidden: Annotated[int, between(1, 16_384)] = 200
+    hidden: Annotated[int, UNITS] = 200
     """units per hidden layer"""
-    layers: Annotated[int, between(1, 64)] = 3
+    layers: Annotated[int, LAYERS] = 3
     """hidden layers"""
     activation: Annotated[str, one_of(*ACTIVATIONS)] = "silu"
     """hidden activation: silu (swish, as PETS), relu or tanh"""

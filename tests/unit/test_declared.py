@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from testbed.config import OneOf, Part, Range, build, declared, field_types
+from testbed.config import OneOf, Part, Range, between, build, config_class, declared, field_types
 from testbed.errors import UserError
 from testbed.loop import TrainConfig, check_memory, make_agent, resolve
 from testbed.registry import AGENTS, load_plugins
@@ -321,3 +321,33 @@ def test_settings_table_shows_the_parts_fields():
     rows = {x.split("│")[1].strip(): x for x in res.stdout.splitlines() if x.startswith("│ ")}
     assert "5" in rows["planner.horizon"] and "(planner icem)" in rows["planner.horizon"]
     assert "[1, 64]" in rows["model.members"] and "│ 5 " in rows["model.members"]
+
+
+def test_each_class_relations_run_once_after_one_check():
+    """config_class: the declared rules are checked once, then every class's own __post_init__ along the MRO,
+    base first, each once, with no super() call."""
+    calls = []
+
+    @config_class
+    class Base:
+        n: typing.Annotated[int, between(1, 10)] = 1
+
+        def __post_init__(self) -> None:
+            calls.append("base")
+
+    @config_class
+    class Child(Base):
+        m: int = 0
+
+        def __post_init__(self) -> None:
+            calls.append("child")
+            if self.m > self.n:
+                raise ValueError("m must be <= n")
+
+    Child(n=2, m=1)
+    assert calls == ["base", "child"]
+    with pytest.raises(ValueError, match="n must be in"):
+        Child(n=0)
+    assert calls == ["base", "child"]  # the rule failed before any relation ran
+    with pytest.raises(ValueError, match="m must be <= n"):
+        Child(n=1, m=2)

@@ -249,7 +249,7 @@ def test_a_setting_only_another_rule_reads_is_refused_not_ignored(agent, tmp_pat
     spec = AGENTS[agent]
     needs = ["demos=x"] if spec.takes_demos else []
     rule = resolve("FetchReach", agent, 0, needs, Budget(epochs=1), tmp_path).agent_cfg
-    name = getattr(rule, "rule", {"td3_her": "td3", "sac_her": "sac", "rlpd": "sac"}.get(agent, "ddpg"))
+    name = getattr(rule, "rule", None) or agents.RULE_OF[agent]
     defaults = {f.name: f.default for f in dataclasses.fields(spec.config_cls)}
     for field in sorted(RULE_FIELDS):
         other = defaults[field] * 2 + 0.05 if isinstance(defaults[field], float) else \
