@@ -12,11 +12,14 @@ from __future__ import annotations
 from typing import Any
 
 from agents.offpolicy import memory_bytes as offpolicy_bytes
+from agents.pilco import WIRINGS
 from testbed.config import part
 from testbed.tasks import Task
 
 F32 = 4
 """bytes of a float32"""
+F64 = 8
+"""bytes of a float64 (PILCO's GPs and moment matching)"""
 TRAINED = 4
 """copies of each trained weight: itself, its gradient and Adam's two moments"""
 
@@ -90,3 +93,20 @@ def mpc(task: Task, cfg: Any, n_envs: int) -> int:
 def mpc_value(task: Task, cfg: Any, n_envs: int) -> int:
     """The off-policy learner's replay and nets, the world model, and plans over population + proposals."""
     return offpolicy_bytes(task, cfg, n_envs) + world_model(cfg, task) + planning(task, n_envs, cfg, cfg.proposals)
+
+
+def pilco(task: Task, cfg: Any, n_envs: int) -> int:
+    """PILCO's moment matching over the planning horizon, kept for the policy gradient: per step, for each
+    pair of the S modelled dims a (N, N) matrix of the GP's N points and its exp (planners/pilco.gp_moments),
+    and the same for the controller's n_basis centres and its A driven actions; then the fitted GP's
+    constants (its pair weights and inverse kernels) and its fit (S kernels of N x N with their gradients).
+    N is gp_inducing when set, else gp_max_points. An unsupported task holds nothing: the agent refuses it."""
+    if task.name not in WIRINGS:
+        return 0
+    w = WIRINGS[task.name]
+    s, a = w.model.state_dim, len(w.act_idx)
+    n, nb = cfg.gp_inducing or cfg.gp_max_points, cfg.n_basis
+    horizon = cfg.plan_horizon or w.plan_horizon or task.horizon
+    pairs, act_pairs = s * (s + 1) // 2, a * (a + 1) // 2
+    per_step = 4 * (pairs * n * n + act_pairs * nb * nb)
+    return F64 * (horizon * per_step + (pairs + s) * n * n + 4 * s * n * n)

@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 
 from testbed.collect import STATE_SPEC, clear_warm_start
-from testbed.errors import UserError
+from testbed.errors import UserError, why
 from testbed.stopping import pid_alive, unwinding
 from testbed.tasks import Task
 from testbed.types import Episodes
@@ -239,7 +239,7 @@ def load(dataset_id: str) -> Any:
         raise UserError(f"dataset {dataset_id!r} holds no episodes; collect it again (`testbed demos collect`)"
                         ) from None
     except Exception as e:  # h5py / json errors of a damaged dataset
-        raise UserError(f"dataset {dataset_id!r} is corrupt or unreadable ({type(e).__name__})") from None
+        raise UserError(f"dataset {dataset_id!r} is corrupt or unreadable ({why(e)})") from None
 
 
 def episode_digests(episodes: Iterable[Any]) -> list[str]:
@@ -283,7 +283,7 @@ def read_episodes(dataset: Any) -> list[Any]:
                 list(dataset.iterate_episodes([i]))
             except Exception as e:
                 raise UserError(f"dataset {dataset.spec.dataset_id!r} is corrupt: episode {i} cannot be read "
-                                f"({type(e).__name__}); collect it again (`testbed demos collect`)") from None
+                                f"({why(e)}); collect it again (`testbed demos collect`)") from None
         raise UserError(f"dataset {dataset.spec.dataset_id!r} cannot be read; collect it again") from None
 
 

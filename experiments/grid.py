@@ -7,6 +7,7 @@ import math
 import multiprocessing as mp
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -246,6 +247,8 @@ def run_grid(preset: Preset, report_dir: Path, jobs: int, progress: GridProgress
         pending = set(futures)
         while pending:
             finished, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+            if any(isinstance(f.exception(), BrokenProcessPool) for f in finished):
+                raise_killed(progress, pool)
             for f in finished:
                 if f.exception() is None:
                     progress.update(done=futures[f])
@@ -271,6 +274,17 @@ POLL_S = 2.0
 def one_line(e: BaseException) -> str:
     text = str(e).strip().splitlines()
     return f"{type(e).__name__}: {text[-1] if text else ''}"
+
+
+def raise_killed(progress: GridProgress, pool: ProcessPoolExecutor) -> None:
+    """A cell's process died (a signal, the kernel's out-of-memory killer): the pool cannot go on, so the grid
+    stops here with one line saying so. The cells it ran resume from their checkpoints on the rerun."""
+    codes = [p.exitcode for p in (getattr(pool, "_processes", None) or {}).values() if p.exitcode]
+    how = f"killed by signal {-codes[0]}" if codes and codes[0] < 0 else "it ended abruptly"
+    ran = ", ".join(f"{t}/{a}/seed {s}" for t, a, s in sorted(progress.running)) or "a cell"
+    pool.shutdown(wait=False, cancel_futures=True)
+    raise UserError(f"a cell's process died ({how}) while {ran} ran; {len(progress.done)} of {progress.total} "
+                    "cells are finished; rerun the same command to go on (each cell resumes where it stopped)")
 
 
 def raise_failures(progress: GridProgress) -> None:

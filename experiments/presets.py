@@ -31,7 +31,7 @@ from fnmatch import fnmatchcase
 from pathlib import Path
 from typing import Any
 
-from testbed.errors import UserError
+from testbed.errors import UserError, why
 from testbed.types import Budget
 
 GRIDS = Path(__file__).parent / "grids"
@@ -226,7 +226,7 @@ def load_grid(path: Path) -> Preset:
     try:
         data = tomllib.loads(path.read_text())
     except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"--grid {path}: cannot read it ({type(e).__name__})") from None
+        raise UserError(f"--grid {path}: cannot read it ({why(e)})") from None
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"--grid {path} is not valid TOML: {e}") from None
     return make_grid(path.stem, data)

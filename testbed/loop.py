@@ -17,7 +17,7 @@ from testbed import grasp, runs
 from testbed import settings as settings_mod
 from testbed.collect import Collector
 from testbed.config import FRACTION, at_least, between, build, config_class, one_of, split_overrides, to_dict
-from testbed.errors import UserError
+from testbed.errors import MISFIT, UserError
 from testbed.policy import save_policy
 from testbed.registry import AgentSpec, get_agent
 from testbed.seeding import seed_everything
@@ -229,9 +229,10 @@ def check_memory(run: Run, available: int | None = None) -> None:
     need = run.spec.memory(run.task, run.agent_cfg, run.train_cfg.n_envs)
     available = available if available is not None else available_memory()
     if available is not None and need > available:
-        raise UserError(f"this run would hold about {need / 2**30:,.1f} GiB (replays, networks, batches; "
+        raise UserError(f"this run would hold about {need / 2**30:,.1f} GiB (replays, networks, batches, GPs; "
                         f"agents/memory.py) and the machine has {available / 2**30:,.1f} GiB available; lower "
-                        "buffer_size (or workers, hidden, layers, the batch and population sizes)")
+                        "buffer_size (or workers, hidden, layers, the batch and population sizes; pilco: "
+                        "gp_inducing or gp_max_points, plan_horizon)")
 
 
 def available_memory() -> int | None:
@@ -336,8 +337,8 @@ def load_agent(run: Run, agent: Any, state: dict[str, Any], label: str) -> None:
                             f"config.json says {mine!r}")
     try:
         agent.load_state_dict(state["agent"])
-    except (KeyError, RuntimeError, ValueError, TypeError) as e:
-        raise UserError(f"{label}: its checkpoint does not fit agent {run.spec.name!r} ({type(e).__name__})") from None
+    except (KeyError, RuntimeError, ValueError, TypeError):
+        raise UserError(f"{label}: its checkpoint does not fit agent {run.spec.name!r}" + MISFIT) from None
 
 
 def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, Any] | None,

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from testbed import runs
-from testbed.errors import UserError
+from testbed.errors import MISFIT, UserError, why
 from testbed.tasks import Task
 
 LEARNING_ONLY = frozenset({"replay", "data", "actor_opt", "critic_opt", "extra_opt", "opt", "targets", "rng",
@@ -83,8 +83,8 @@ def load_policy(path: str | Path) -> Policy:
                         "observation does not carry; it cannot act from predict(obs)")
     try:
         agent.load_state_dict({**agent.state_dict(), **state["agent"]})
-    except (KeyError, RuntimeError, ValueError, TypeError) as e:
-        raise UserError(f"{path}: the policy does not fit agent {run.spec.name!r} ({type(e).__name__})") from None
+    except (KeyError, RuntimeError, ValueError, TypeError):
+        raise UserError(f"{path}: the policy does not fit agent {run.spec.name!r}" + MISFIT) from None
     return Policy(run.task, run.spec.name, agent, state["config"])
 
 
@@ -110,7 +110,7 @@ def _read(path: Path) -> dict[str, Any]:
     try:
         state = runs.from_storage(torch.load(path, map_location="cpu", weights_only=False))
     except Exception as e:  # a damaged or foreign file: torch raises many kinds
-        raise UserError(f"{path} is not a readable policy file ({type(e).__name__})") from None
+        raise UserError(f"{path} is not a readable policy file ({why(e)})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT or "config" not in state or "agent" not in state:
         raise UserError(f"{path} is not a testbed policy file (export one with `testbed export RUN --out FILE`)")
     return state

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from testbed.errors import UserError
+from testbed.errors import UserError, why
 from testbed.stopping import pid_alive
 
 METRIC_COLUMNS = ["epoch", "env_steps", "wall_s", "cpu_s", "test_success_rate", "test_return", "train_success_rate"]
@@ -251,7 +251,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     try:
         state = _arrays(torch.load(path, map_location="cpu", weights_only=False))
     except Exception as e:  # torch raises many kinds for a damaged file
-        raise UserError(f"checkpoint {path} is corrupt or unreadable ({type(e).__name__})") from None
+        raise UserError(f"checkpoint {path} is corrupt or unreadable ({why(e)})") from None
     if not isinstance(state, dict) or "agent" not in state:
         raise UserError(f"checkpoint {path} is not a testbed checkpoint")
     return state

@@ -1,6 +1,7 @@
 """Bad input through the real CLI: one line on stderr, exit code 2, no traceback, nothing overwritten."""
 
 import json
+import re
 
 import pytest
 
@@ -12,6 +13,7 @@ def _assert_clean_error(res, *needles):
     assert "Traceback" not in res.stderr
     lines = [ln for ln in res.stderr.strip().splitlines() if ln]
     assert len(lines) == 1, res.stderr
+    assert not re.search(r"[A-Z]\w*(Error|Exception)\b", lines[0]), f"names an exception class: {lines[0]}"
     for n in needles:
         assert n in lines[0], lines[0]
 
@@ -107,6 +109,7 @@ def test_wording_cases_of_the_hostile_review(finished_run, tmp_path):
     _assert_clean_error(cli("train", "--resume", str(finished_run), "--steps", "10"), "is below the")
     grid = str(tmp_path / "g.toml")
     _assert_clean_error(cli("compare", "--preset", "smoke", "--grid", grid, "--dry-run"), "name two grids")
+    _assert_clean_error(cli("compare", "--grid", str(tmp_path), "--dry-run"), "cannot read it (is a directory)")
     for agent, setting, said in (("td3_her", "min_over=3", "more than the 2 critics"),
                                  ("ddpg_her", "min_over=2", "min_over is for td3_her and sac_her")):
         _assert_clean_error(cli("train", "--task", "FetchReach", "--agent", agent, "--epochs", "1", setting,

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import signal
 import time
 
@@ -178,6 +179,14 @@ def _children(pid):
     return kids
 
 
+def _cmdline(pid):
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
+
+
 def _alive(pid):
 
     try:
@@ -201,6 +210,25 @@ def test_a_killed_compare_leaves_no_worker_training(tmp_path):
     while any(_alive(w) for w in workers) and time.time() < deadline:
         time.sleep(0.2)
     assert not any(_alive(w) for w in workers)
+
+
+def test_a_killed_cell_stops_the_grid_with_one_line_that_says_so(tmp_path):
+    """SIGKILL of one cell's process (as the out-of-memory killer would): the driver says which cells ran and
+    how many are finished, not that every cell failed; the rerun finishes the grid."""
+    out = tmp_path / "report"
+    proc = popen("compare", "--preset", "smoke", "--out", str(out), "--jobs", "2", "n_cycles=20")
+    deadline = time.time() + 180
+    while not list(out.glob("runs/*/checkpoint.pt")) and time.time() < deadline:
+        time.sleep(0.2)
+    cells = [k for k in _children(proc.pid) if _alive(k) and b"resource_tracker" not in _cmdline(k)]
+    assert cells, "the grid's pool workers should be running"
+    os.kill(cells[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert "a cell's process died (killed by signal 9) while FetchReach/" in lines[0], lines[0]
+    assert "cells failed" not in lines[0] and "BrokenProcessPool" not in lines[0], lines[0]
 
 
 def test_outputs_are_checked_before_the_work(tmp_path):

@@ -22,10 +22,12 @@ from testbed.config import OneOf, Part, Range, between, build, config_class, dec
 from testbed.errors import UserError
 from testbed.loop import TrainConfig, check_memory, make_agent, resolve
 from testbed.registry import AGENTS, load_plugins
+from testbed.tasks import get_task
 from testbed.types import Budget
 
 load_plugins()
 
+from agents.pilco import PilcoConfig  # noqa: E402
 from planners import PLANNERS  # noqa: E402
 from world_models.cost import CostConfig  # noqa: E402
 from world_models.registry import MODELS  # noqa: E402
@@ -122,6 +124,22 @@ def test_every_agent_estimates_its_memory_and_sizes_at_their_ceilings_are_refuse
         return
     with pytest.raises(UserError, match="GiB available"):
         check_memory(run, available=24 * GiB)
+
+
+def test_pilco_estimates_its_moment_matching_and_gp_sizes_at_their_ceilings_are_refused(tmp_path):
+    """PILCO holds, per step of its planning horizon, (N, N) matrices for every pair of modelled dims (N the
+    GP's points); measured on dmc cart-pole at N = 300 and 600 (the policy gradient's peak above the start:
+    0.78 and 2.99 GiB, bench/RESULTS.md ch. 5), the estimate is 0.8-1.5x that and grows as N^2."""
+    at = {n: AGENTS["pilco"].memory(get_task("dmc:cartpole-swingup"), PilcoConfig(gp_max_points=n), 1)
+          for n in (300, 600)}
+    assert 0.78 * GiB <= at[300] <= 1.5 * 0.78 * GiB and 2.99 * GiB <= at[600] <= 1.5 * 2.99 * GiB, at
+    for task in ("dmc:cartpole-swingup", "FetchReach"):
+        check_memory(resolve(task, "pilco", 0, [], Budget(epochs=1), tmp_path), available=2 * GiB)
+    for big in ("gp_inducing=0 gp_max_points=10000", "gp_inducing=1000 plan_horizon=1000",
+                "n_basis=1000 plan_horizon=1000"):
+        run = resolve("dmc:cartpole-swingup", "pilco", 0, big.split(), Budget(epochs=1), tmp_path)
+        with pytest.raises(UserError, match="GiB available"):
+            check_memory(run, available=24 * GiB)
 
 
 @pytest.mark.parametrize("agent", AGENT_NAMES)
