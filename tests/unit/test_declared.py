@@ -129,7 +129,7 @@ def test_every_agent_estimates_its_memory_and_sizes_at_their_ceilings_are_refuse
 def test_pilco_estimates_its_moment_matching_and_gp_sizes_at_their_ceilings_are_refused(tmp_path):
     """PILCO holds, per step of its planning horizon, (N, N) matrices for every pair of modelled dims (N the
     GP's points); measured on dmc cart-pole at N = 300 and 600 (the policy gradient's peak above the start:
-    0.78 and 2.99 GiB, bench/RESULTS.md ch. 5), the estimate is 0.8-1.5x that and grows as N^2."""
+    0.78 and 2.99 GiB, bench/log/2026-12-24.md), the estimate is 1-1.5x that and grows as N^2."""
     at = {n: AGENTS["pilco"].memory(get_task("dmc:cartpole-swingup"), PilcoConfig(gp_max_points=n), 1)
           for n in (300, 600)}
     assert 0.78 * GiB <= at[300] <= 1.5 * 0.78 * GiB and 2.99 * GiB <= at[600] <= 1.5 * 2.99 * GiB, at
