@@ -70,6 +70,8 @@ class MPCConfig:
         CostConfig(self.particles, self.shaping, self.risk)  # the cost's own checks of its settings
         if self.planner == CASADI and self.model != "mlp":
             raise ValueError(f"planner casadi needs the mlp model written as a casadi expression, not {self.model!r}")
+        if self.planner == CASADI and self.shaping == "none":
+            raise ValueError("planner casadi needs a cost with a gradient: shaping dense or reach, not none")
 
 
 @config_class
@@ -143,29 +145,17 @@ class MPCAgent:
         return np.clip(actions, -1.0, 1.0)
 
     def _plan_each(self, start: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        """One plan per env, each on its own cost (planners without steps, and casadi) -> actions (B, A)."""
+        """One plan per env, each on its own cost (planners that plan alone: random, cem, mppi, casadi)
+        -> actions (B, A)."""
         actions = np.zeros((len(self.planners), self.task.act_dim), np.float32)
         for i, planner in enumerate(self.planners):
-            if self.cfg.planner == CASADI:
-                actions[i] = planner.plan(start[i].astype(np.float64), goals[i])[0]
-                continue
             cost = make_cost(self.model, self.task, start[i], goals[i], self.cfg.particles, self.cfg.shaping,
                              self.gen, self.cfg.risk)
             actions[i] = planner.plan(cost)[0]
         return actions
 
     def _planner(self, i: int) -> Any:
-        if self.cfg.planner != CASADI:
-            return make_planner(self.cfg.planner, self.planner_cfg, self.task.act_dim, self.seed + i)
-        import casadi as ca
-
-        lo, hi = self.task.achieved_slice
-
-        def stage_cost(x: Any, u: Any, goal: Any) -> Any:  # squared goal distance, a little action effort
-            return ca.sumsqr(x[lo:hi] - goal) + 1e-3 * ca.sumsqr(u)
-
-        return make_planner(CASADI, self.planner_cfg, self.task.act_dim, self.seed + i, obs_dim=self.task.obs_dim,
-                            goal_dim=self.task.goal_dim, dynamics=self.model.to_casadi, stage_cost=stage_cost)
+        return make_planner(self.cfg.planner, self.planner_cfg, self.task.act_dim, self.seed + i)
 
     def _transitions(self) -> Transitions:
         # episode ids follow the order of collection, so each keeps its side of the held-out split
@@ -201,9 +191,7 @@ class MPCAgent:
         self.fitted = True
         out = {"model_train_loss": stats.train_loss, "model_val_loss": stats.val_loss,
                "model_val_mse": stats.val_mse, "model_epochs": float(stats.epochs), **part_errors(self.task, stats)}
-        if self.cfg.planner == CASADI:  # the NLP holds the model's weights: rebuild it at the next episode
-            out["casadi_failures"] = float(sum(p.failures for p in self.planners))
-            self.planners = []
+        out["planner_failures"] = float(sum(p.failures for p in self.planners))
         return out
 
     def state_dict(self) -> dict[str, Any]:

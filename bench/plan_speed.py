@@ -109,7 +109,7 @@ def casadi_solve_ms(repeats: int) -> tuple[float, float, int, int]:
     goal = x0[:3] + 0.1
     times, iters = [], []
     for _ in range(repeats + 1):
-        plan = planner.plan(x0, goal)
+        plan = planner.solve(x0, goal)
         times.append(planner.last.seconds)
         iters.append(planner.last.iterations)
         x0 = planner.rollout(x0, plan)[1]

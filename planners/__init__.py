@@ -1,9 +1,10 @@
 """Optimisers over action sequences, by name: `make_planner("cem", cfg, act_dim, seed)`.
 
-Sampling planners (random, cem, icem, mppi) implement testbed.protocols.Planner: `plan(cost)` with a
-cost closure over (P, H, A) action sequences in [-1, 1] -> (P,) costs, `reset()` at an episode start.
-The casadi planner plans on a symbolic model instead: `plan(x0, goal)`, built with make_planner's
-keyword arguments (obs_dim, goal_dim, dynamics, stage_cost, terminal_cost; see CasadiMPC).
+Every planner implements testbed.protocols.Planner: `plan(cost)` -> (H, A), `reset()` at an episode start.
+The sampling planners (random, cem, icem, mppi) score (P, H, A) action sequences in [-1, 1] with the cost
+closure -> (P,) costs; the casadi planner reads the problem the cost names (a PlanningProblem: start, goal,
+model, task, shaping) and solves it as an NLP on the model's casadi form (CasadiPlanner; CasadiMPC is its
+solver, for any symbolic dynamics and costs).
 
 How an agent uses one: one planner per env (each keeps its own warm start), seeded seed + i;
 
@@ -20,7 +21,7 @@ from __future__ import annotations
 from typing import Any
 
 from planners.base import SamplingConfig, SamplingPlanner, shift
-from planners.casadi_mpc import CasadiConfig, CasadiMPC
+from planners.casadi_mpc import CasadiConfig, CasadiMPC, CasadiPlanner
 from planners.cem import CEM, CEMConfig
 from planners.icem import ICEM, ICEMConfig
 from planners.mppi import MPPI, MPPIConfig
@@ -32,14 +33,14 @@ PLANNERS: dict[str, tuple[type, type]] = {
     "cem": (CEMConfig, CEM),
     "icem": (ICEMConfig, ICEM),
     "mppi": (MPPIConfig, MPPI),
-    "casadi": (CasadiConfig, CasadiMPC),
+    "casadi": (CasadiConfig, CasadiPlanner),
 }
-"""name -> (frozen config class, planner class); the class is called as cls(cfg, act_dim, seed, **extra)."""
+"""name -> (frozen config class, planner class); the class is called as cls(cfg, act_dim, seed)."""
 PLANNER_CONFIGS: dict[str, type] = {name: cfg for name, (cfg, _) in PLANNERS.items()}
 """name -> config class (an agent's `planner.FIELD=VALUE` sets that class's fields)"""
 
 
-def make_planner(name: str, cfg: Any | None, act_dim: int, seed: int = 0, **extra: Any) -> Any:
+def make_planner(name: str, cfg: Any | None, act_dim: int, seed: int = 0) -> Any:
     """The planner called `name`, with cfg (None = that planner's defaults) for act_dim actions.
 
     Raises UserError for an unknown name and ValueError for a config of another planner.
@@ -50,10 +51,11 @@ def make_planner(name: str, cfg: Any | None, act_dim: int, seed: int = 0, **extr
     cfg = config_cls() if cfg is None else cfg
     if not isinstance(cfg, config_cls):
         raise ValueError(f"planner {name!r} takes a {config_cls.__name__}, not a {type(cfg).__name__}")
-    return planner_cls(cfg, act_dim, seed, **extra)
+    return planner_cls(cfg, act_dim, seed)
 
 
 __all__ = [
-    "CEM", "ICEM", "MPPI", "PLANNERS", "PLANNER_CONFIGS", "CEMConfig", "CasadiConfig", "CasadiMPC", "ICEMConfig",
-    "MPPIConfig", "RandomConfig", "RandomShooting", "SamplingConfig", "SamplingPlanner", "make_planner", "shift",
+    "CEM", "ICEM", "MPPI", "PLANNERS", "PLANNER_CONFIGS", "CEMConfig", "CasadiConfig", "CasadiMPC", "CasadiPlanner",
+    "ICEMConfig", "MPPIConfig", "RandomConfig", "RandomShooting", "SamplingConfig", "SamplingPlanner", "make_planner",
+    "shift",
 ]

@@ -96,6 +96,9 @@ class SamplingPlanner:
     the warm start. A subclass keeps in `_warm` the (H, A) sequence the next plan should start from
     (before shifting), or None after `reset`."""
 
+    failures = 0
+    """plans that fell back to an earlier one (a solver that did not converge): a sampling plan always stands"""
+
     def __init__(self, cfg: SamplingConfig, act_dim: int, seed: int = 0) -> None:
         if act_dim < 1:
             raise ValueError(f"act_dim must be >= 1, not {act_dim}")

@@ -20,6 +20,7 @@ import numpy as np
 
 from planners.base import SHIFT_FILLS
 from testbed.config import above, at_least, between, config_class, one_of
+from testbed.protocols import PlanningProblem
 
 Dynamics = Callable[[ca.MX, ca.MX], ca.MX]
 """f(x (D,), u (A,)) -> next x (D,), a casadi expression (a learned MLP, a linear model, ...)."""
@@ -61,7 +62,7 @@ class SolveInfo:
 
 
 class CasadiMPC:
-    """plan(x0 (D,), goal (G,)) -> (H, A) in [-1, 1]; `reset()` at an episode start.
+    """solve(x0 (D,), goal (G,)) -> (H, A) in [-1, 1]; `reset()` at an episode start.
 
     `dynamics`, `stage_cost` and `terminal_cost` are called once, on casadi symbols, when the NLP is
     built. `seed` is accepted for the registry's uniform signature; the solver is deterministic.
@@ -139,7 +140,7 @@ class CasadiMPC:
         xs[:, 0] = x0
         return xs.T, u.T
 
-    def plan(self, x0: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def solve(self, x0: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Solve from observation x0 (D,) towards goal (G,): the action sequence (H, A) in [-1, 1]."""
         x0, goal = np.asarray(x0, float).reshape(-1), np.asarray(goal, float).reshape(-1)
         if x0.shape != (self.obs_dim,) or goal.shape != (self.goal_dim,):
@@ -166,3 +167,60 @@ class CasadiMPC:
             self.failures += 1
         self._X, self._U = xs.T.copy(), us.T.copy()
         return us.astype(np.float32)
+
+
+EFFORT = 1e-3
+"""weight of the squared actions in the goal stage cost"""
+
+
+def goal_stage_cost(task: Any, shaping: str) -> StageCost:
+    """The stage cost of a goal task as a casadi expression: the squared distance of the achieved goal to the
+    goal plus EFFORT x the squared actions; with shaping reach on a task with an object (a gripper slice), also
+    the squared distance of the gripper to the object. The sampling planners' reach cost steers the gripper
+    to a spot behind the object (world_models.cost.reach_target); this one to the object itself."""
+    if shaping == "none":
+        raise ValueError("planner casadi needs a cost with a gradient: shaping dense or reach, not none (the "
+                         "sparse reward)")
+    lo, hi = task.achieved_slice
+    grip = task.gripper_slice if shaping == "reach" else None
+
+    def stage(x: Any, u: Any, goal: Any) -> Any:
+        cost = ca.sumsqr(x[lo:hi] - goal) + EFFORT * ca.sumsqr(u)
+        return cost if grip is None else cost + ca.sumsqr(x[grip[0]:grip[1]] - x[lo:hi])
+
+    return stage
+
+
+class CasadiPlanner:
+    """The registry's `casadi` planner, a testbed.protocols.Planner: plan(cost) -> (H, A) for a cost that names
+    its problem (a PlanningProblem, as world_models.cost.make_cost gives) on a model with a casadi form
+    (`to_casadi`: the mlp). It builds a CasadiMPC from the model and the task's goal stage cost at its first
+    plan and again whenever the model's weights changed since (`model.fits`); reset() forgets the warm start.
+    `failures` counts the solves over all its NLPs that fell back to the shifted previous plan."""
+
+    def __init__(self, cfg: CasadiConfig, act_dim: int, seed: int = 0) -> None:
+        self.cfg, self.act_dim, self.seed = cfg, act_dim, seed
+        self.mpc: CasadiMPC | None = None
+        self._built_for: tuple[int, int] | None = None
+        self._earlier_failures = 0
+
+    @property
+    def failures(self) -> int:
+        return self._earlier_failures + (self.mpc.failures if self.mpc is not None else 0)
+
+    def reset(self) -> None:
+        if self.mpc is not None:
+            self.mpc.reset()
+
+    def plan(self, cost: PlanningProblem) -> np.ndarray:
+        model = cost.model
+        if not hasattr(model, "to_casadi"):
+            raise ValueError(f"planner casadi needs a model with a casadi form (mlp), not {type(model).__name__}")
+        version = (id(model), model.fits)
+        if self.mpc is None or version != self._built_for:
+            self._earlier_failures = self.failures
+            task = cost.task
+            self.mpc = CasadiMPC(self.cfg, self.act_dim, self.seed, obs_dim=task.obs_dim, goal_dim=task.goal_dim,
+                                 dynamics=model.to_casadi, stage_cost=goal_stage_cost(task, cost.shaping))
+            self._built_for = version
+        return self.mpc.solve(np.asarray(cost.start, float), np.asarray(cost.goal, float))

@@ -61,8 +61,28 @@ TrajectoryCost = Callable[[Tensor], Tensor]
 current observation, goal and model; every sampling planner sees only this."""
 
 
+class PlanningProblem(Protocol):
+    """A TrajectoryCost that also names the problem it scores (world_models.cost.GoalCost), for a planner
+    that writes the problem in its own form rather than sampling the closure (casadi's NLP)."""
+
+    start: np.ndarray
+    """(D,) the observation planning starts from"""
+    goal: np.ndarray
+    """(G,) the goal"""
+    model: WorldModel
+    task: Any
+    """the testbed.tasks.Task (its achieved-goal and gripper slices)"""
+    shaping: str
+    """the planning cost's shaping: none, dense or reach (world_models.cost.CostConfig)"""
+
+    def __call__(self, actions: Tensor) -> Tensor: ...
+
+
 class Planner(Protocol):
-    """Optimises an (H, A) action sequence against a cost; warm-started from its last plan."""
+    """Optimises an (H, A) action sequence against a cost; warm-started from its last plan. `failures`
+    counts the plans that fell back to the shifted previous one (0 for the sampling planners)."""
+
+    failures: int
 
     def plan(self, cost: TrajectoryCost) -> np.ndarray:
         """The best sequence found, (H, A) in [-1, 1]. Call `reset()` at an episode start."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import itertools
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 import numpy as np
@@ -18,7 +19,7 @@ import torch
 from torch import Tensor
 
 from testbed.config import at_least, between, config_class, one_of
-from testbed.protocols import TrajectoryCost, WorldModel
+from testbed.protocols import WorldModel
 from testbed.tasks import Task, make_gym_env
 from world_models import reward as R
 from world_models.common import model_device
@@ -104,7 +105,7 @@ BatchedCost = Callable[[Tensor, Tensor], Tensor]
 def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,
               shaping: str = CostConfig.shaping, generator: torch.Generator | None = None,
               risk: float = CostConfig.risk, gamma: float = 1.0,
-              terminal: Callable[[Tensor], Tensor] | None = None) -> TrajectoryCost:
+              terminal: Callable[[Tensor], Tensor] | None = None) -> GoalCost:
     """The cost closure for planning from `obs` (D,) (a simulator state for the mujoco model)
     towards `goal` (G,); see the module docstring and CostConfig for particles, shaping and risk.
     With `terminal` (predicted obs (B, D) -> value (B,), e.g. a learned critic) the score of a sequence is
@@ -116,7 +117,26 @@ def make_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int
     starts, goals = np.asarray(obs)[None], np.asarray(goal)[None]
     value = None if terminal is None else (lambda s, g: terminal(s))
     batched = make_batched_cost(model, task, starts, goals, particles, shaping, generator, risk, gamma, value)
-    return lambda actions: batched(actions, torch.zeros(actions.shape[0], dtype=torch.long))
+    return GoalCost(lambda actions: batched(actions, torch.zeros(actions.shape[0], dtype=torch.long)),
+                    starts[0], goals[0], model, task, shaping)
+
+
+@dataclass(frozen=True)
+class GoalCost:
+    """A TrajectoryCost, (P, H, A) sequences -> (P,) costs, that also names the problem it scores, for a
+    planner that writes the problem in its own form (casadi's NLP, from the model's casadi expression and the
+    goal distance): where planning starts `start` (D,), the goal `goal` (G,), the model, the task and the
+    shaping the score was made with."""
+
+    score: Callable[[Tensor], Tensor]
+    start: np.ndarray
+    goal: np.ndarray
+    model: WorldModel
+    task: Task
+    shaping: str
+
+    def __call__(self, actions: Tensor) -> Tensor:
+        return self.score(actions)
 
 
 def make_batched_cost(model: WorldModel, task: Task, obs: Any, goal: Any, particles: int = CostConfig.particles,

@@ -100,6 +100,8 @@ class MLPModel:
         self.x_norm = Standardizer.identity(self.obs_dim + self.act_dim)
         self.y_norm = Standardizer.identity(self.obs_dim)
         self.fitted = False
+        self.fits = 0
+        """times the weights changed (a fit or a load): what has compiled them (casadi's NLP) rebuilds"""
         self.device = CPU
 
     def to_device(self, device: str | torch.device) -> None:
@@ -145,6 +147,7 @@ class MLPModel:
                     break
         self.net.load_state_dict(best_state)
         self.fitted = True
+        self.fits += 1
         with torch.no_grad():
             pred = self.y_norm.inverse(self.net(x_va))
             dims = (pred - (y[va] if len(va) else y[tr])).square().mean(0)  # (D,)
@@ -223,3 +226,4 @@ class MLPModel:
         self.x_norm = Standardizer.from_state_dict(state["x_norm"]).to(self.device)
         self.y_norm = Standardizer.from_state_dict(state["y_norm"]).to(self.device)
         self.fitted = bool(state["fitted"])
+        self.fits += 1

@@ -35,7 +35,7 @@ def test_mpc_ensemble_reaches_0_8_on_fetch_reach_within_1000_steps(tmp_path):
 def test_mpc_mlp_with_the_casadi_planner_reaches_fetch_reach_goals(tmp_path):
     rows = _train("mpc_mlp", tmp_path, 300, "planner=casadi", "planner.horizon=5", until=0.8)
     assert max(r["test_success_rate"] for r in rows) >= 0.8, rows
-    assert "casadi_failures" in rows[-1]
+    assert "planner_failures" in rows[-1]
 
 
 def test_mpc_oracle_plans_on_the_simulator_to_fetch_reach_goals(tmp_path):

@@ -314,6 +314,7 @@ def test_a_part_is_set_field_by_field_over_the_agents_defaults(tmp_path):
     (["planner.population=x"], "override planner.population='x': expected an int"),
     (["model.members=2", "model.elites=3"], "model.elites must be <= members (2), got 3"),
     (["planner=casadi"], "planner casadi needs the mlp model"),
+    (["planner=casadi", "model=mlp", "shaping=none"], "planner casadi needs a cost with a gradient"),
 ])
 def test_a_bad_part_setting_is_one_line(given, said, tmp_path):
     with pytest.raises(UserError) as e:

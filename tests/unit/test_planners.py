@@ -263,8 +263,8 @@ def _linear_system(seed: int, d: int = 4, a: int = 2):
 
 def _lq_planner(am, bm, q, r, qf, horizon, **cfg) -> CasadiMPC:
     d, a = bm.shape
-    return make_planner(
-        "casadi", CasadiConfig(horizon=horizon, tol=1e-10, **cfg), a, obs_dim=d, goal_dim=d,
+    return CasadiMPC(
+        CasadiConfig(horizon=horizon, tol=1e-10, **cfg), a, obs_dim=d, goal_dim=d,
         dynamics=lambda x, u: ca.mtimes(am, x) + ca.mtimes(bm, u),
         stage_cost=lambda x, u, g: ca.bilin(q, x - g, x - g) + ca.bilin(r, u, u),
         terminal_cost=lambda x, g: ca.bilin(qf, x - g, x - g),
@@ -288,7 +288,7 @@ def test_casadi_matches_the_riccati_lqr_solution():
     lqr = np.array(lqr)
     assert np.abs(lqr).max() < 1.0  # bounds inactive: the unconstrained LQR is the optimum
     planner = _lq_planner(am, bm, q, r, qf, horizon)
-    plan = planner.plan(x0, np.zeros(d))
+    plan = planner.solve(x0, np.zeros(d))
     assert planner.last.success and planner.failures == 0
     np.testing.assert_allclose(plan, lqr, atol=1e-5)
     np.testing.assert_allclose(planner.states, planner.rollout(x0, plan), atol=1e-5)
@@ -316,7 +316,7 @@ def test_casadi_matches_a_box_constrained_qp_solved_in_numpy():
         y, u, t = u_next + (t - 1) / t_next * (u_next - u), u_next, t_next
     qp = u.reshape(horizon, a)
     assert (np.abs(qp) > 1 - 1e-9).sum() >= 2  # bounds active
-    plan = _lq_planner(am, bm, q, r, qf, horizon).plan(x0, np.zeros(d))
+    plan = _lq_planner(am, bm, q, r, qf, horizon).solve(x0, np.zeros(d))
     np.testing.assert_allclose(plan, qp, atol=1e-4)
 
 
@@ -359,7 +359,7 @@ def test_casadi_plans_through_a_tanh_network_and_is_locally_optimal():
     sym, num = _tanh_mlp(0, d, a)
     planner = _mlp_planner(sym, d, a, horizon)
     x0, goal = np.array([0.1, -0.2, 0.3, 0.0]), np.array([0.6, 0.4])
-    plan = planner.plan(x0, goal)
+    plan = planner.solve(x0, goal)
     assert planner.last.success, planner.last
     assert plan.shape == (horizon, a) and np.abs(plan).max() <= 1.0
     xs = [x0]
@@ -382,7 +382,7 @@ def test_casadi_warm_start_is_the_shifted_previous_solution():
     xs0, us0 = planner.initial_guess(x0)
     assert np.array_equal(us0, np.zeros((horizon, a)))
     np.testing.assert_allclose(xs0, planner.rollout(x0, us0))
-    plan = planner.plan(x0, goal)
+    plan = planner.solve(x0, goal)
     states = planner.states
     x1 = states[1] + 0.01
     xs, us = planner.initial_guess(x1)
@@ -399,29 +399,73 @@ def test_casadi_failure_falls_back_to_the_shifted_previous_plan():
     x0, goal = np.array([0.1, -0.2, 0.3, 0.0]), np.array([0.6, 0.4])
     # too few iterations on a nonlinear problem: IPOPT stops with Maximum_Iterations_Exceeded
     starved = _mlp_planner(sym, d, a, horizon, max_iter=1)
-    plan = starved.plan(x0, goal)
+    plan = starved.solve(x0, goal)
     assert starved.failures == 1 and not starved.last.success
     assert starved.last.status == "Maximum_Iterations_Exceeded"
     np.testing.assert_array_equal(plan, np.zeros((horizon, a)))  # nothing to fall back on but zeros
     # a solve that succeeds, then one IPOPT cannot even start (a NaN goal)
     planner = _mlp_planner(sym, d, a, horizon)
-    good = planner.plan(x0, goal)
+    good = planner.solve(x0, goal)
     assert planner.failures == 0
-    fallback = planner.plan(x0, np.array([np.nan, 0.0]))
+    fallback = planner.solve(x0, np.array([np.nan, 0.0]))
     assert planner.failures == 1 and planner.solves == 2 and not planner.last.success
     np.testing.assert_allclose(fallback, np.concatenate([good[1:], np.zeros((1, a))]), atol=1e-6)
     # and the planner recovers on the next sane goal
-    planner.plan(x0, goal)
+    planner.solve(x0, goal)
     assert planner.last.success and planner.failures == 1
 
 
 def test_casadi_wall_time_limit_counts_as_a_failure_and_bad_shapes_are_refused():
     sym, _ = _tanh_mlp(3, 4, 2)
     planner = _mlp_planner(sym, 4, 2, 6, time_limit=1e-9)
-    planner.plan(np.zeros(4), np.array([0.5, 0.5]))
+    planner.solve(np.zeros(4), np.array([0.5, 0.5]))
     assert planner.failures == 1 and "WallTime" in planner.last.status
     with pytest.raises(ValueError, match="x0 and goal must have shapes"):
-        planner.plan(np.zeros(3), np.zeros(2))
+        planner.solve(np.zeros(3), np.zeros(2))
+
+
+def _fitted_mlp(task, seed: int):
+    """An mlp world model of `task` fitted on random transitions (a linear map plus noise): a real fit."""
+    from testbed.protocols import Transitions
+    from world_models.mlp import MLPConfig, MLPModel
+
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(400, task.obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, (400, task.act_dim)).astype(np.float32)
+    nxt = obs + 0.05 * np.pad(act, ((0, 0), (0, task.obs_dim - task.act_dim)))[:, :task.obs_dim]
+    model = MLPModel(task, MLPConfig(hidden=16, layers=1, max_epochs=3), seed=seed)
+    model.fit(Transitions(obs, act, nxt.astype(np.float32)))
+    return model, obs
+
+
+def test_the_casadi_planner_plans_from_the_cost_it_is_given_and_rebuilds_after_a_fit():
+    """make_planner("casadi") follows the Planner protocol: plan(cost) reads the problem the cost names (start,
+    goal, model, task, shaping), solves the same NLP as a CasadiMPC built by hand, and builds it again when the
+    model's weights change (a fit), keeping its failure count."""
+    from planners.casadi_mpc import goal_stage_cost
+    from testbed.protocols import Transitions
+    from testbed.tasks import get_task
+    from world_models.cost import make_cost
+
+    task = get_task("FetchPush")
+    model, obs = _fitted_mlp(task, 0)
+    cfg = CasadiConfig(horizon=4)
+    planner = make_planner("casadi", cfg, task.act_dim, 0)
+    goal = obs[1, task.achieved_slice[0]:task.achieved_slice[1]] + 0.1
+    cost = make_cost(model, task, obs[0], goal, shaping="reach")
+    plan = planner.plan(cost)
+    by_hand = CasadiMPC(cfg, task.act_dim, obs_dim=task.obs_dim, goal_dim=task.goal_dim, dynamics=model.to_casadi,
+                        stage_cost=goal_stage_cost(task, "reach"))
+    np.testing.assert_allclose(plan, by_hand.solve(obs[0].astype(float), goal.astype(float)), atol=1e-6)
+    first = planner.mpc
+    planner.reset()
+    planner.plan(cost)
+    assert planner.mpc is first  # the same weights: the same NLP, warm start forgotten
+    model.fit(Transitions(obs, np.zeros((len(obs), task.act_dim), np.float32), obs))  # a model that stands still
+    planner.plan(make_cost(model, task, obs[0], goal, shaping="reach"))
+    assert planner.mpc is not first and planner.failures == first.failures + planner.mpc.failures
+    with pytest.raises(ValueError, match="shaping dense or reach, not none"):
+        goal_stage_cost(task, "none")
 
 
 def test_icem_scores_proposed_sequences_in_its_first_iteration():
