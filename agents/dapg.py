@@ -140,13 +140,7 @@ class DAPGAgent:
         return self._x(obs["observation"], obs["desired_goal"])
 
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
-        with torch.no_grad():
-            d = self.net.dist(self._inputs(obs))
-            if explore:
-                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen).to(self.device)
-            else:
-                a = d.mean
-        return a.cpu().numpy()
+        return self.net.act(self._inputs(obs), explore, self.gen).cpu().numpy()
 
     def _pretrain(self) -> float:
         """Behaviour cloning of the policy mean on the demos (MSE); the mean loss of the last pass."""

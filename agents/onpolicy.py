@@ -45,6 +45,15 @@ class ActorCritic(nn.Module):
     def value(self, x: torch.Tensor) -> torch.Tensor:
         return self.v(x).squeeze(-1)
 
+    def act(self, x: torch.Tensor, explore: bool, gen: torch.Generator) -> torch.Tensor:
+        """Actions (B, A) at inputs x (B, X): drawn from N(mean, std) with gen (on the CPU) when exploring,
+        else the mean; without gradients, on one torch thread (one env step's batch is small)."""
+        with torch.no_grad(), one_thread():
+            d = self.dist(x)
+            if not explore:
+                return d.mean
+            return d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen).to(x.device)
+
 
 class OnPolicyBatch(NamedTuple):
     """Rollouts of a Gaussian policy: inputs x (N, T+1, X) (the last bootstraps), the raw sampled actions
@@ -65,9 +74,7 @@ def sample_rollouts(collector: Collector, net: ActorCritic, inputs: Callable[[Ob
 
         def policy(o: Obs, x_ep: list = x_ep, a_ep: list = a_ep) -> np.ndarray:
             x = inputs(o)
-            with torch.no_grad(), one_thread():
-                d = net.dist(x)
-                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen).to(x.device)
+            a = net.act(x, True, gen)
             x_ep.append(x)
             a_ep.append(a)
             return a.cpu().numpy()

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.nets import ACTIVATIONS, INIT_NORMS, one_thread
+from agents.nets import ACTIVATIONS, INIT_NORMS
 from agents.onpolicy import ActorCritic, gae, sample_rollouts
 from testbed.collect import Collector
 from testbed.config import FRACTION, LAYERS, STEP_SIZE, UNITS, above, at_least, between, config_class, one_of
@@ -101,13 +101,7 @@ class PPOAgent:
         ).to(self.device)
 
     def act(self, obs: Obs, *, explore: bool) -> np.ndarray:
-        with torch.no_grad(), one_thread():
-            d = self.net.dist(self._inputs(obs))
-            if explore:
-                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen).to(self.device)
-            else:
-                a = d.mean
-        return a.cpu().numpy()
+        return self.net.act(self._inputs(obs), explore, self.gen).cpu().numpy()
 
     def _collect(self, collector: Collector) -> tuple[dict[str, torch.Tensor], list[Any]]:
         """Rollouts with the inputs and raw actions the policy used. Tensors are (N, ...) flattened."""
