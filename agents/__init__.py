@@ -37,6 +37,8 @@ for _spec in [
     AgentSpec("ddpg_her", "model-free", "DDPG + HER, openai/baselines defaults", OffPolicyConfig, _offpolicy("ddpg")),
     AgentSpec("td3_her", "model-free", "TD3 + HER (twin critics, delayed actor)", OffPolicyConfig, _offpolicy("td3")),
     AgentSpec("sac_her", "model-free", "SAC + HER (entropy-tuned Gaussian actor)", OffPolicyConfig, _offpolicy("sac")),
+    AgentSpec("tqc_her", "model-free", "TQC + HER: SAC with 5 distributional critics, the top atoms dropped from "
+              "the target (Kuznetsov et al. 2020)", OffPolicyConfig, _offpolicy("tqc")),
     AgentSpec("ppo", "model-free", "PPO (GAE, clipped objective), goal-conditioned", PPOConfig,
               lambda task, cfg, seed: PPOAgent(task, cfg, seed)),
     AgentSpec("bc", "imitation", "goal-conditioned behaviour cloning from a Minari dataset (--demos ID)", BCConfig,
@@ -63,8 +65,8 @@ register_agent(PILCO_SPEC)
 register_agent(AgentSpec("dapg", "rl+demos", "DAPG: BC pretraining, then NPG with demo-augmented gradients (--demos)",
                          DAPGConfig, lambda task, cfg, seed: DAPGAgent(task, cfg, seed)))
 
-EPOCH_STEPS = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "mpc_value"),
-                                offpolicy.epoch_steps),
+EPOCH_STEPS = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd",
+                                "mpc_value"), offpolicy.epoch_steps),
                "ppo": ppo.epoch_steps, "dapg": dapg.epoch_steps, "bc": lambda task, cfg, n_envs: 0,
                **dict.fromkeys(("mpc_mlp", "mpc_ensemble", "mpc_oracle"), mpc.epoch_steps)}
 """env steps per epoch by agent (pilco's trials are not fixed in size)"""
@@ -73,6 +75,7 @@ for _name, _steps in EPOCH_STEPS.items():
 
 MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd"),
                           offpolicy.memory_bytes),
+          "tqc_her": partial(offpolicy.memory_bytes, critics=5),
           "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
           "pilco": memory.pilco,
           **dict.fromkeys(("mpc_mlp", "mpc_ensemble", "mpc_oracle"), memory.mpc)}
@@ -80,17 +83,17 @@ MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "
 for _name, _memory in MEMORY.items():
     register_agent(replace(AGENTS[_name], memory=_memory))
 
-RULE_OF = {"ddpg": "ddpg", "ddpg_her": "ddpg", "td3_her": "td3", "sac_her": "sac", "her_bc": "ddpg", "ddpgfd": "ddpg",
-           "rlpd": "sac"}
+RULE_OF = {"ddpg": "ddpg", "ddpg_her": "ddpg", "td3_her": "td3", "sac_her": "sac", "tqc_her": "tqc", "her_bc": "ddpg",
+           "ddpgfd": "ddpg", "rlpd": "sac"}
 """the learning rule of each off-policy agent (mpc_value's is its `rule` setting)"""
 for _name, _rule in RULE_OF.items():
     register_agent(replace(AGENTS[_name], check=partial(check_reads, _rule)))
 register_agent(replace(AGENTS["mpc_value"], check=lambda cfg: check_reads(cfg.rule, cfg)))
 
-MOVABLE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "ppo", "bc", "dapg", "mpc_mlp",
-           "mpc_ensemble", "mpc_value")
+MOVABLE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd", "ppo", "bc", "dapg",
+           "mpc_mlp", "mpc_ensemble", "mpc_value")
 """agents whose networks (and learned world models) move to a device; mpc_oracle and pilco stay on the CPU"""
-STARTS_FROM_RUN = ("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd", "mpc_value", "ppo")
+STARTS_FROM_RUN = ("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd", "mpc_value", "ppo")
 """agents that take --init-from (the off-policy family from a bc run, ppo from a bc or ppo run)"""
 for _name in AGENTS:
     register_agent(replace(AGENTS[_name], movable=_name in MOVABLE, starts_from_run=_name in STARTS_FROM_RUN))

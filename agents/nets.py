@@ -75,6 +75,24 @@ class Critics(nn.Module):
         return torch.stack([q(xa).squeeze(-1) for q in self.qs])
 
 
+class QuantileCritics(nn.Module):
+    """n distributional Q networks, each `quantiles` atoms of the return (the loss places atom m at the
+    quantile midpoint (m + 1/2) / quantiles). atoms(x (B, X), a (B, A)) -> (n, B, quantiles); forward gives
+    each critic's mean atom (n, B), the value every consumer of Critics reads."""
+
+    def __init__(self, inp: int, act_dim: int, hidden: tuple[int, ...], n: int, quantiles: int,
+                 layernorm: bool = False) -> None:
+        super().__init__()
+        self.qs = nn.ModuleList(mlp(inp + act_dim, quantiles, hidden, layernorm=layernorm) for _ in range(n))
+
+    def atoms(self, x: Tensor, a: Tensor) -> Tensor:
+        xa = torch.cat([x, a], dim=-1)
+        return torch.stack([q(xa) for q in self.qs])
+
+    def forward(self, x: Tensor, a: Tensor) -> Tensor:
+        return self.atoms(x, a).mean(-1)
+
+
 @torch.no_grad()
 def xavier_init(module: nn.Module) -> None:
     """Xavier-uniform weights and zero biases in every linear layer (openai/baselines' initialiser)."""

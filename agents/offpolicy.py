@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from agents.nets import ACTIVATIONS, INIT_NORMS, INITS, one_thread
-from agents.rules import RULES, Nets, target_min
+from agents.rules import RULES, Nets, target_min, values
 from agents.samples import Sample, Updated
 from testbed.collect import Collector
 from testbed.config import FRACTION, LAYERS, STEP_SIZE, UNITS, above, at_least, below, between, config_class, one_of
@@ -90,9 +90,14 @@ class OffPolicyConfig:
     init_alpha: Annotated[float, above(0)] = 0.1
     """SAC: initial entropy temperature (tuned towards entropy -|A| afterwards)"""
     n_critics: Annotated[int, between(0, 64)] = 0
-    """critics: 0 = the algorithm's own (DDPG 1, TD3/SAC 2); more makes a REDQ-style ensemble (TD3/SAC)"""
+    """critics: 0 = the algorithm's own (DDPG 1, TD3/SAC 2, TQC 5); more makes a REDQ-style ensemble
+    (TD3/SAC)"""
     min_over: Annotated[int, between(0, 64)] = 0
     """TD3/SAC: the target takes the minimum over this many randomly drawn critics (REDQ: 2); 0 = over all"""
+    quantiles: Annotated[int, between(1, 1_000)] = 25
+    """TQC: atoms of the return each distributional critic predicts"""
+    drop_quantiles: Annotated[int, between(0, 1_000)] = 2
+    """TQC: atoms per critic dropped from the top of the pooled target atoms (the overestimation control)"""
     critic_layernorm: bool = False
     """LayerNorm in the critics' hidden layers (REDQ/RLPD-style critics stay stable at high update ratios)"""
     critic_warmup: Annotated[int, at_least(0, 1_000_000)] = 0
@@ -145,15 +150,16 @@ def epoch_steps(task: Task, cfg: OffPolicyConfig, n_envs: int) -> int:
     return cycles(task, cfg) * cfg.workers * n_envs * task.horizon
 
 
-def memory_bytes(task: Task, cfg: OffPolicyConfig, n_envs: int) -> int:
+def memory_bytes(task: Task, cfg: OffPolicyConfig, n_envs: int, critics: int = 2) -> int:
     """What the agent holds once its replays are full: every worker's replay of buffer_size transitions
     (float32 observation, achieved and desired goal, action; the episode's last observation besides), and
-    the networks with their targets and Adam moments (4 copies of each weight)."""
+    the networks with their targets and Adam moments (4 copies of each weight); `critics` is the rule's own
+    number when n_critics is 0 (TQC's 5)."""
     per_step = task.obs_dim + 2 * task.goal_dim + task.act_dim
     replay = cfg.workers * cfg.buffer_size * per_step * 4 * (task.horizon + 1) // task.horizon
     width, depth = cfg.hidden, cfg.layers
     inp = task.obs_dim + task.goal_dim
-    weights = (inp * width + (depth - 1) * width * width + width * task.act_dim) * (1 + max(cfg.n_critics, 2))
+    weights = (inp * width + (depth - 1) * width * width + width * task.act_dim) * (1 + max(cfg.n_critics, critics))
     return int(replay + 4 * 4 * weights)
 
 
@@ -264,7 +270,8 @@ class OffPolicyAgent:
 
     def td_target(self, x2: torch.Tensor, reward: torch.Tensor, discount: float | torch.Tensor) -> torch.Tensor:
         """r + discount * V'(x2), clipped to the range the rewards allow; V' is the rule's next value plus its
-        entropy bonus, or with ibrl the start policy's plain value where the critics rate it higher. -> (N,)."""
+        entropy bonus, or with ibrl the start policy's plain value where the critics rate it higher. -> (N,),
+        or (N, K) for a rule whose next value is K target atoms (TQC)."""
         with torch.no_grad():
             q2, bonus = self.rule.next_value(self.nets, self.targets, x2, self.cfg)
             v2 = q2 + bonus
@@ -272,6 +279,9 @@ class OffPolicyAgent:
                 # the critics' plain values: the start policy is deterministic and earns no entropy bonus
                 q_start = target_min(self.targets.critic(x2, self.rule.act(self.start, x2, False)), self.cfg)
                 v2 = torch.where(q_start > q2, q_start, v2)
+            if v2.ndim == 2:  # target atoms (N, K) of a distributional critic: one return per atom
+                reward, discount = reward.unsqueeze(-1), discount if isinstance(discount, float) else \
+                    discount.unsqueeze(-1)
             return (reward + discount * v2).clamp(*self.target_range)
 
     def critic_step(self, loss: torch.Tensor) -> None:
@@ -316,8 +326,9 @@ class OffPolicyAgent:
             y = self.td_target(self._inputs(term.next_obs, s.batch.goal), self.on_device(term.reward),
                                self.on_device(term.discount))
             targets.append((term.weight, y))
-        q = self.nets.critic(x, a)  # (n critics, N)
-        errors = sum(weight * (q - y.unsqueeze(0)) ** 2 for weight, y in targets)
+        pred = self.rule.predict(self.nets, x, a)  # (n critics, N) values, or a distributional critic's atoms
+        errors = sum(weight * self.rule.td_errors(pred, y) for weight, y in targets)  # (n critics, N)
+        q = values(pred, 2)  # (n critics, N)
         if s.weights is not None:
             errors = self.on_device(s.weights) * errors
         critic_loss = errors.mean(dim=1).sum()
@@ -333,7 +344,7 @@ class OffPolicyAgent:
                 actor_loss, extra, logged = self.actor_loss(x, a)
             self.actor_step(actor_loss, extra, grads)
             losses |= logged
-        return losses | self.after_update(Updated(s.slots, (q[0] - targets[0][1]).detach(), action_grad))
+        return losses | self.after_update(Updated(s.slots, (q[0] - values(targets[0][1], 1)).detach(), action_grad))
 
     def on_device(self, v: float | np.ndarray) -> float | torch.Tensor:
         """A per-row array (N,) as a tensor on the agent's device; a float stays a float."""

@@ -12,7 +12,7 @@ from typing import Any, Protocol
 import torch
 from torch import Tensor, nn
 
-from agents.nets import ACTIVATIONS, Critics, DeterministicActor, SquashedGaussianActor, polyak_update
+from agents.nets import ACTIVATIONS, Critics, DeterministicActor, QuantileCritics, SquashedGaussianActor, polyak_update
 from testbed.errors import UserError
 
 
@@ -39,10 +39,43 @@ class Rule(Protocol):
     def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> tuple[Tensor, Tensor | float]:
         """The target critics' value of the next action at x2 (B,), and the entropy bonus the target adds to
         it ((B,), or 0 for a deterministic actor)."""
+    def predict(self, nets: Nets, x: Tensor, a: Tensor) -> Tensor:
+        """What the critic loss fits at (x, a): the critics' values (n, N), or a distributional critic's atoms
+        (n, N, M)."""
+    def td_errors(self, pred: Tensor, y: Tensor) -> Tensor:
+        """Each critic's loss per row (n, N) of `predict`'s output against the TD targets y: (N,) values, or
+        (N, K) target atoms."""
     def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]: ...
     def after_actor_step(self, nets: Nets, extra_opt: Any, extra: Any) -> None: ...
     def delay(self, cfg: Any) -> int: ...
     def move_targets(self, nets: Nets, targets: Nets, polyak: float) -> None: ...
+
+
+def values(t: Tensor, ndim: int) -> Tensor:
+    """Values from critics' outputs or TD targets of `ndim` dims: t itself, or with one dim more (atoms of a
+    distributional critic, last) their mean."""
+    return t if t.ndim == ndim else t.mean(-1)
+
+
+def predict_values(nets: Nets, x: Tensor, a: Tensor) -> Tensor:
+    """The critics' values at (x, a): (n, N)."""
+    return nets.critic(x, a)
+
+
+def squared_errors(pred: Tensor, y: Tensor) -> Tensor:
+    """Squared TD errors of values pred (n, N) against targets y (N,): (n, N)."""
+    return (pred - y.unsqueeze(0)) ** 2
+
+
+def quantile_huber(atoms: Tensor, y: Tensor) -> Tensor:
+    """The quantile Huber loss (kappa 1) of each critic's atoms (n, N, M), atom m at the quantile midpoint
+    tau_m = (m + 1/2) / M, against the target atoms y (N, K), averaged over atoms and targets: (n, N)
+    (Dabney et al. 2018; TQC's critic loss)."""
+    m = atoms.shape[-1]
+    taus = (torch.arange(m, device=atoms.device, dtype=atoms.dtype) + 0.5) / m
+    u = y[None, :, None, :] - atoms[..., None]  # (n, N, M, K)
+    huber = torch.where(u.abs() <= 1.0, 0.5 * u.square(), u.abs() - 0.5)
+    return ((taus[:, None] - (u < 0).float()).abs() * huber).mean((-1, -2))
 
 
 class DDPG:
@@ -66,6 +99,9 @@ class DDPG:
 
     def make_extra_opt(self, nets: Nets, cfg: Any) -> None:
         return None
+
+    predict = staticmethod(predict_values)
+    td_errors = staticmethod(squared_errors)
 
     def act(self, nets: Nets, x: Tensor, explore: bool) -> Tensor:
         return nets.actor(x)
@@ -154,6 +190,9 @@ class SAC:
     def make_extra_opt(self, nets: Nets, cfg: Any) -> torch.optim.Optimizer:
         return torch.optim.Adam([nets.log_alpha], lr=cfg.lr_actor)
 
+    predict = staticmethod(predict_values)
+    td_errors = staticmethod(squared_errors)
+
     def act(self, nets: Nets, x: Tensor, explore: bool) -> Tensor:
         return nets.actor(x, deterministic=not explore)[0]
 
@@ -180,7 +219,49 @@ class SAC:
         polyak_update(targets.critic, nets.critic, polyak)
 
 
-RULES: dict[str, type] = {"ddpg": DDPG, "td3": TD3, "sac": SAC}
+class TQC(SAC):
+    """SAC with distributional critics whose target drops its highest atoms (Kuznetsov et al. 2020): each of n
+    critics (5 unless n_critics says) predicts `quantiles` atoms of the return; the target pools every target
+    critic's atoms at the next action, sorted, less the top drop_quantiles x n, minus the entropy term; each
+    critic fits the kept atoms by the quantile Huber loss; the actor climbs the mean of all atoms."""
+
+    reads = SAC.reads | {"quantiles", "drop_quantiles"}
+    n_critics = 5
+
+    def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
+        if cfg.min_over:
+            raise UserError("min_over: tqc drops its critics' top atoms, not whole critics; drop min_over")
+        if cfg.ibrl:
+            raise UserError("ibrl: tqc's targets are atoms, not the one value ibrl compares; drop ibrl")
+        if cfg.drop_quantiles >= cfg.quantiles:
+            raise UserError(f"drop_quantiles={cfg.drop_quantiles} would drop every one of the {cfg.quantiles} "
+                            "atoms per critic; give drop_quantiles < quantiles")
+        self.target_entropy = -float(act_dim)
+        actor = SquashedGaussianActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
+        critics = QuantileCritics(inp, act_dim, hidden, n_critics(cfg, self.n_critics), cfg.quantiles,
+                                  cfg.critic_layernorm)
+        self.drop = cfg.drop_quantiles * len(critics.qs)
+        return Nets(actor, critics, log_alpha=torch.log(torch.tensor(cfg.init_alpha)))
+
+    def predict(self, nets: Nets, x: Tensor, a: Tensor) -> Tensor:
+        return nets.critic.atoms(x, a)
+
+    def td_errors(self, pred: Tensor, y: Tensor) -> Tensor:
+        return quantile_huber(pred, y)
+
+    def next_value(self, nets: Nets, targets: Nets, x2: Tensor, cfg: Any) -> tuple[Tensor, Tensor | float]:
+        a2, logp2 = nets.actor(x2)
+        atoms = targets.critic.atoms(x2, a2)  # (n, B, M)
+        pooled = atoms.permute(1, 0, 2).reshape(x2.shape[0], -1).sort(-1).values  # (B, n M)
+        return pooled[:, : pooled.shape[1] - self.drop], (-nets.log_alpha.exp() * logp2).unsqueeze(-1)
+
+    def actor_loss(self, nets: Nets, x: Tensor, cfg: Any) -> tuple[Tensor, Any]:
+        a, logp = nets.actor(x)
+        alpha = nets.log_alpha.exp().detach()
+        return (alpha * logp - nets.critic(x, a).mean(0)).mean(), logp.detach()
+
+
+RULES: dict[str, type] = {"ddpg": DDPG, "td3": TD3, "sac": SAC, "tqc": TQC}
 RULE_FIELDS = frozenset().union(*(r.reads for r in RULES.values()))
 """settings that only some rules read (exploration noise, TD3's smoothing and delay, SAC's temperature)"""
 

@@ -44,8 +44,8 @@ def test_ddpg_and_ppo_run_and_log_on_sparse_push(tmp_path):
         assert (tmp_path / f"FetchPush__{agent}" / "metrics.csv").exists()
 
 
-@pytest.mark.parametrize("agent", ["td3_her", "sac_her"])
-def test_td3_and_sac_her_solve_fetch_reach_within_5000_steps(agent, tmp_path):
+@pytest.mark.parametrize("agent", ["td3_her", "sac_her", "tqc_her"])
+def test_td3_sac_and_tqc_her_solve_fetch_reach_within_5000_steps(agent, tmp_path):
     rows = _train("FetchReach", agent, tmp_path, Budget(env_steps=5000, success=0.9))
     assert "critic_loss" in rows[0]
     assert _reached(rows, 0.9, 5000), [(r["env_steps"], r["test_success_rate"]) for r in rows]

@@ -139,6 +139,53 @@ def test_sac_soft_targets_are_not_clipped_at_zero():
     assert float(y.mean()) > 0.0  # alpha 10 x entropy of a wide 4-d Gaussian policy
 
 
+def test_quantile_huber_atoms_fitted_to_samples_land_on_their_quantiles():
+    """Free atoms fitted by the quantile Huber loss to draws of N(0, 10^2) settle at its quantile midpoints (the
+    Huber's kappa of 1 is small beside a spread of 10), in order: the loss TQC's critics learn by. With the
+    asymmetric weight dropped or the taus reversed, the atoms would sit at the median or in reverse order."""
+    from statistics import NormalDist
+
+    from agents.rules import quantile_huber
+
+    gen = torch.Generator().manual_seed(0)
+    y = 10.0 * torch.randn(1, 4000, generator=gen)  # (N=1, K) target atoms
+    atoms = torch.zeros(1, 1, 9, requires_grad=True)  # (n=1, N=1, M=9)
+    opt = torch.optim.Adam([atoms], lr=0.1)
+    for _ in range(3000):
+        opt.zero_grad()
+        quantile_huber(atoms, y).sum().backward()
+        opt.step()
+    got = atoms.detach().flatten()
+    # the draws' quantiles, within 5% (the Huber part pulls the tail atoms a little towards the centre)
+    np.testing.assert_allclose(got, torch.quantile(y, (torch.arange(9) + 0.5) / 9), rtol=0.05, atol=0.2)
+    want = [10.0 * NormalDist().inv_cdf((m + 0.5) / 9) for m in range(9)]  # and, within their noise, N(0, 10^2)'s
+    np.testing.assert_allclose(got, want, atol=1.0)
+
+
+def test_tqc_targets_pool_the_critics_atoms_and_drop_the_top_ones():
+    tqc = OffPolicyAgent(REACH, OffPolicyConfig(quantiles=10, drop_quantiles=3, init_alpha=1e-9), "tqc")
+    assert len(tqc.nets.critic.qs) == 5
+    x2 = torch.randn(64, REACH.obs_dim + REACH.goal_dim)
+    kept, bonus = tqc.rule.next_value(tqc.nets, tqc.targets, x2, tqc.cfg)
+    assert kept.shape == (64, 5 * 10 - 5 * 3) and bonus.shape == (64, 1)
+    with torch.no_grad():
+        a2, _ = tqc.nets.actor(x2)
+    pooled = tqc.targets.critic.atoms(x2, a2).permute(1, 0, 2).reshape(64, -1)  # (B, 50); a2 is drawn afresh:
+    assert (kept[:, -1] <= pooled.max(-1).values).all()  # compare only what does not depend on the draw
+    assert torch.equal(kept, kept.sort(-1).values)
+    y = tqc.td_target(x2, torch.zeros(64), tqc.gamma)  # the reward and discount reach every atom
+    assert y.shape == (64, 35)
+    for bad, said in (("drop_quantiles=10", "would drop every one"), ("min_over=2", "tqc drops"),
+                      ("ibrl=true", "ibrl: tqc")):
+        field, value = bad.split("=")
+        with pytest.raises(UserError, match=said):
+            OffPolicyAgent(REACH, OffPolicyConfig(quantiles=10, **{field: eval(value.title())}), "tqc")
+    with pytest.raises(UserError, match="quantiles=5: td3 does not read it"):
+        from agents.rules import check_reads
+
+        check_reads("td3", OffPolicyConfig(quantiles=5))
+
+
 def test_device_is_one_run_setting_checked_up_front(tmp_path):
     from pathlib import Path
 
