@@ -37,7 +37,7 @@ for _spec in [
     AgentSpec("ddpg_her", "model-free", "DDPG + HER, openai/baselines defaults", OffPolicyConfig, _offpolicy("ddpg")),
     AgentSpec("td3_her", "model-free", "TD3 + HER (twin critics, delayed actor)", OffPolicyConfig, _offpolicy("td3")),
     AgentSpec("sac_her", "model-free", "SAC + HER (entropy-tuned Gaussian actor)", OffPolicyConfig, _offpolicy("sac")),
-    AgentSpec("tqc_her", "model-free", "TQC + HER: SAC with 5 distributional critics, the top atoms dropped from "
+    AgentSpec("tqc_her", "model-free", "TQC + HER: SAC with 2 distributional critics, the top atoms dropped from "
               "the target (Kuznetsov et al. 2020)", OffPolicyConfig, _offpolicy("tqc")),
     AgentSpec("ppo", "model-free", "PPO (GAE, clipped objective), goal-conditioned", PPOConfig,
               lambda task, cfg, seed: PPOAgent(task, cfg, seed)),
@@ -75,8 +75,7 @@ for _name, _steps in EPOCH_STEPS.items():
 
 MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd"),
                           offpolicy.memory_bytes),
-          "tqc_her": partial(offpolicy.memory_bytes, critics=5),
-          "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
+                    "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
           "pilco": memory.pilco,
           **dict.fromkeys(("mpc_mlp", "mpc_ensemble", "mpc_oracle"), memory.mpc)}
 """what each agent holds once built and full, checked before a run starts"""

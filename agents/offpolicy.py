@@ -90,7 +90,7 @@ class OffPolicyConfig:
     init_alpha: Annotated[float, above(0)] = 0.1
     """SAC: initial entropy temperature (tuned towards entropy -|A| afterwards)"""
     n_critics: Annotated[int, between(0, 64)] = 0
-    """critics: 0 = the algorithm's own (DDPG 1, TD3/SAC 2, TQC 5); more makes a REDQ-style ensemble
+    """critics: 0 = the algorithm's own (DDPG 1, TD3/SAC/TQC 2); more makes a REDQ-style ensemble
     (TD3/SAC)"""
     min_over: Annotated[int, between(0, 64)] = 0
     """TD3/SAC: the target takes the minimum over this many randomly drawn critics (REDQ: 2); 0 = over all"""
@@ -154,7 +154,7 @@ def memory_bytes(task: Task, cfg: OffPolicyConfig, n_envs: int, critics: int = 2
     """What the agent holds once its replays are full: every worker's replay of buffer_size transitions
     (float32 observation, achieved and desired goal, action; the episode's last observation besides), and
     the networks with their targets and Adam moments (4 copies of each weight); `critics` is the rule's own
-    number when n_critics is 0 (TQC's 5)."""
+    number when n_critics is 0."""
     per_step = task.obs_dim + 2 * task.goal_dim + task.act_dim
     replay = cfg.workers * cfg.buffer_size * per_step * 4 * (task.horizon + 1) // task.horizon
     width, depth = cfg.hidden, cfg.layers

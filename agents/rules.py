@@ -10,6 +10,7 @@ import dataclasses
 from typing import Any, Protocol
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from agents.nets import ACTIVATIONS, Critics, DeterministicActor, QuantileCritics, SquashedGaussianActor, polyak_update
@@ -72,10 +73,13 @@ def quantile_huber(atoms: Tensor, y: Tensor) -> Tensor:
     tau_m = (m + 1/2) / M, against the target atoms y (N, K), averaged over atoms and targets: (n, N)
     (Dabney et al. 2018; TQC's critic loss)."""
     m = atoms.shape[-1]
-    taus = (torch.arange(m, device=atoms.device, dtype=atoms.dtype) + 0.5) / m
-    u = y[None, :, None, :] - atoms[..., None]  # (n, N, M, K)
-    huber = torch.where(u.abs() <= 1.0, 0.5 * u.square(), u.abs() - 0.5)
-    return ((taus[:, None] - (u < 0).float()).abs() * huber).mean((-1, -2))
+    taus = ((torch.arange(m, device=atoms.device, dtype=atoms.dtype) + 0.5) / m)[:, None]  # (M, 1)
+    target = y[None, :, None, :].expand(atoms.shape[0], -1, m, -1)  # (n, N, M, K)
+    pred = atoms[..., None].expand_as(target)
+    huber = F.huber_loss(pred, target, reduction="none", delta=1.0)
+    with torch.no_grad():  # |tau - 1(y < atom)|: the quantile's asymmetric weight
+        weight = torch.where(target < pred, 1.0 - taus, taus)
+    return (weight * huber).mean((-1, -2))
 
 
 class DDPG:
@@ -221,12 +225,13 @@ class SAC:
 
 class TQC(SAC):
     """SAC with distributional critics whose target drops its highest atoms (Kuznetsov et al. 2020): each of n
-    critics (5 unless n_critics says) predicts `quantiles` atoms of the return; the target pools every target
+    critics (2 unless n_critics says: Stable-Baselines3's default and rl-zoo's on Fetch; the paper's 5 cost
+    3.6x the update on FetchPush) predicts `quantiles` atoms of the return; the target pools every target
     critic's atoms at the next action, sorted, less the top drop_quantiles x n, minus the entropy term; each
     critic fits the kept atoms by the quantile Huber loss; the actor climbs the mean of all atoms."""
 
     reads = SAC.reads | {"quantiles", "drop_quantiles"}
-    n_critics = 5
+    n_critics = 2
 
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
         if cfg.min_over:

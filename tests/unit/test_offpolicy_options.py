@@ -164,17 +164,17 @@ def test_quantile_huber_atoms_fitted_to_samples_land_on_their_quantiles():
 
 def test_tqc_targets_pool_the_critics_atoms_and_drop_the_top_ones():
     tqc = OffPolicyAgent(REACH, OffPolicyConfig(quantiles=10, drop_quantiles=3, init_alpha=1e-9), "tqc")
-    assert len(tqc.nets.critic.qs) == 5
+    assert len(tqc.nets.critic.qs) == 2
     x2 = torch.randn(64, REACH.obs_dim + REACH.goal_dim)
     kept, bonus = tqc.rule.next_value(tqc.nets, tqc.targets, x2, tqc.cfg)
-    assert kept.shape == (64, 5 * 10 - 5 * 3) and bonus.shape == (64, 1)
+    assert kept.shape == (64, 2 * 10 - 2 * 3) and bonus.shape == (64, 1)
     with torch.no_grad():
         a2, _ = tqc.nets.actor(x2)
     pooled = tqc.targets.critic.atoms(x2, a2).permute(1, 0, 2).reshape(64, -1)  # (B, 50); a2 is drawn afresh:
     assert (kept[:, -1] <= pooled.max(-1).values).all()  # compare only what does not depend on the draw
     assert torch.equal(kept, kept.sort(-1).values)
     y = tqc.td_target(x2, torch.zeros(64), tqc.gamma)  # the reward and discount reach every atom
-    assert y.shape == (64, 35)
+    assert y.shape == (64, 14)
     for bad, said in (("drop_quantiles=10", "would drop every one"), ("min_over=2", "tqc drops"),
                       ("ibrl=true", "ibrl: tqc")):
         field, value = bad.split("=")
