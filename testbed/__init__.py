@@ -26,15 +26,17 @@ def train(task: str, agent: str, *, seed: int = 0, steps: int | None = None, epo
           eval_every: int | None = None, until: float | None = None, out: str | Path | None = None,
           demos: str | None = None, **settings: Any) -> Path:
     """Train one agent on one task as `testbed train` does (settings are its field=value overrides, e.g.
-    n_step=3 or settings="tuned"); returns the run folder. The envs step in this process (n_workers=0) unless
+    n_step=3 or settings="tuned"; a part's fields as a dict, planner_settings={"population": 64}, or by their
+    dotted names, **{"model.members": 5}); returns the run folder. The envs step in this process (n_workers=0) unless
     settings say otherwise, so it runs from a notebook or a script without a main guard. Bad input raises
     testbed.errors.UserError."""
     from testbed import runs
-    from testbed.config import check_seed
+    from testbed.config import check_seed, parts
     from testbed.errors import UserError
     from testbed.loop import check_budget, resolve
     from testbed.loop import train as run_training
-    from testbed.registry import load_plugins
+    from testbed.registry import get_agent, load_plugins
+    from testbed.settings import as_overrides, flat
     from testbed.types import Budget
 
     load_plugins()
@@ -43,8 +45,9 @@ def train(task: str, agent: str, *, seed: int = 0, steps: int | None = None, epo
     run_dir = Path(out) if out is not None else runs.default_run_dir(task, agent, check_seed(seed))
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise UserError(f"out {run_dir} already exists and is not empty; choose another folder")
-    settings = {"n_workers": 0, **settings}
-    overrides = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in settings.items()]
+    prefix = {field: name for name, (field, _) in parts(get_agent(agent).config_cls).items()}  # planner_settings
+    dotted = {f"{prefix[k]}.{f}": x for k, v in settings.items() if k in prefix for f, x in v.items()}
+    overrides = as_overrides(flat({"n_workers": 0, **{k: v for k, v in settings.items() if k not in prefix}, **dotted}))
     run = resolve(task, agent, check_seed(seed), overrides + ([f"demos={demos}"] if demos else []), budget, run_dir)
     run_training(run)
     return run_dir
@@ -52,18 +55,19 @@ def train(task: str, agent: str, *, seed: int = 0, steps: int | None = None, epo
 
 def compare(preset: str = "families", *, out: str | Path | None = None, jobs: int = 0, **settings: Any
             ) -> list[dict[str, str]]:
-    """Run a compare preset as `testbed compare --preset` does (settings: field=value for every run) and return
-    the rows of its results.csv (one per run and test policy). Its cells run in worker processes: call it
-    under `if __name__ == "__main__":` in a script, as Python's multiprocessing asks."""
+    """Run a compare preset as `testbed compare --preset` does (settings: field=value for every run, given as
+    train's are) and return the rows of its results.csv (one per run and test policy). Its cells run in worker
+    processes: call it under `if __name__ == "__main__":` in a script, as Python's multiprocessing asks."""
     import csv
     import os
 
     from rich.console import Console
 
     from testbed.registry import COMMANDS, load_plugins
+    from testbed.settings import as_overrides, flat
 
     load_plugins()
-    overrides = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in settings.items()]
+    overrides = as_overrides(flat(settings))
     report_dir = COMMANDS["compare"](preset=preset, grid=None, tasks=None, agents=None, seeds="0", steps=None,
                                      epochs=None, overrides=overrides, out=None if out is None else Path(out),
                                      jobs=jobs or os.cpu_count() or 1, dry_run=False, console=Console(quiet=True))

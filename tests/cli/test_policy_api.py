@@ -1,5 +1,7 @@
 """The Python API: a trained run's policy acts in a plain gymnasium loop, from its folder or an exported file."""
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -50,3 +52,9 @@ def test_train_from_python_returns_the_run_folder(tmp_path):
     assert (run_dir / "metrics.csv").exists() and (run_dir / "policy.pt").exists()
     with pytest.raises(UserError, match="unknown setting 'n_cyclez'"):
         testbed.train("FetchReach", "ddpg_her", steps=200, out=tmp_path / "s", n_cyclez=2)
+    part = testbed.train("FetchReach", "mpc_mlp", steps=100, out=tmp_path / "p", planner="cem", n_test=1,
+                         rollouts_per_epoch=1, planner_settings={"population": 8, "iterations": 1},
+                         **{"model.hidden": 16})
+    applied = json.loads((part / "config.json").read_text())["agent_config"]
+    assert applied["planner"] == "cem" and applied["planner_settings"] == {"population": 8, "iterations": 1}
+    assert applied["model_settings"] == {"hidden": 16}
