@@ -73,7 +73,7 @@ EPOCH_STEPS = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_h
 for _name, _steps in EPOCH_STEPS.items():
     register_agent(replace(AGENTS[_name], epoch_steps=_steps))
 
-MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "her_bc", "ddpgfd", "rlpd"),
+MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd"),
                           offpolicy.memory_bytes),
                     "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
           "pilco": memory.pilco,

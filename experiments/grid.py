@@ -6,10 +6,12 @@ import json
 import math
 import multiprocessing as mp
 import os
+import signal
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, fields
 from pathlib import Path
+from typing import Any
 
 from experiments.presets import Preset
 from experiments.progress import GridProgress
@@ -245,10 +247,12 @@ def run_grid(preset: Preset, report_dir: Path, jobs: int, progress: GridProgress
     try:
         futures = {pool.submit(_run_cell, *c, preset, cell_dir(report_dir, *c), jobs): c for c in todo}
         pending = set(futures)
+        workers: dict[int, Any] = {}  # every worker process seen: the pool forgets a dead one
         while pending:
+            workers.update(getattr(pool, "_processes", None) or {})
             finished, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
             if any(isinstance(f.exception(), BrokenProcessPool) for f in finished):
-                raise_killed(progress, pool)
+                raise_killed(progress, pool, workers)
             for f in finished:
                 if f.exception() is None:
                     progress.update(done=futures[f])
@@ -276,10 +280,14 @@ def one_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {text[-1] if text else ''}"
 
 
-def raise_killed(progress: GridProgress, pool: ProcessPoolExecutor) -> None:
+def raise_killed(progress: GridProgress, pool: ProcessPoolExecutor, workers: dict[int, Any]) -> None:
     """A cell's process died (a signal, the kernel's out-of-memory killer): the pool cannot go on, so the grid
-    stops here with one line saying so. The cells it ran resume from their checkpoints on the rerun."""
-    codes = [p.exitcode for p in (getattr(pool, "_processes", None) or {}).values() if p.exitcode]
+    stops here with one line saying so. The cells it ran resume from their checkpoints on the rerun. `workers`
+    are the pool's processes seen so far; the dead one is named by its signal (the pool sends SIGTERM to
+    the others once it breaks, so that signal is named only when it is the only one)."""
+    for p in workers.values():
+        p.join(timeout=1.0)
+    codes = sorted((p.exitcode for p in workers.values() if p.exitcode), key=lambda c: c == -signal.SIGTERM)
     how = f"killed by signal {-codes[0]}" if codes and codes[0] < 0 else "it ended abruptly"
     ran = ", ".join(f"{t}/{a}/seed {s}" for t, a, s in sorted(progress.running)) or "a cell"
     pool.shutdown(wait=False, cancel_futures=True)
@@ -299,7 +307,6 @@ def die_with_parent() -> None:
     """In a grid worker: the kernel sends it SIGTERM when the driver dies, even by SIGKILL (Linux
     PR_SET_PDEATHSIG), so no orphan keeps training a cell that a rerun of `compare` also trains."""
     import ctypes
-    import signal
 
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
