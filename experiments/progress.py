@@ -37,6 +37,8 @@ class GridProgress:
             self.done.add(done)
         if failed is not None:
             self.failed[failed[0]] = failed[1]
+            (task, row, seed), why = failed
+            self.say(f"cell {task}/{row}/seed {seed} failed: {why}")  # said when it happens: a grid runs for days
         if running is not None:
             self.running = set(running)
         self.running -= self.done | set(self.failed)
