@@ -6,6 +6,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import shutil
 import signal
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -120,8 +121,10 @@ def _run_cell(task: str, name: str, seed: int, preset: Preset, run_dir: Path, jo
     run = _resolve(preset, task, name, seed, run_dir, jobs, every)
     if finished(run_dir, run.config()["budget"]):  # e.g. a committed cell on a fresh clone: no checkpoint needed
         return task, name, seed
+    start_over_if_lost(run_dir, f"{task}/{name}/seed {seed}")
     if parse_row(name).pretrain is not None:
         source_dir = pretrain_dir(run_dir.parent.parent, task, name, seed)
+        start_over_if_lost(source_dir, f"{task}/{name}/seed {seed}'s pretraining")
         source = _resolve(preset, task, name, seed, source_dir, jobs, every, pretrain=True)
         train(source, resume=(source_dir / "config.json").exists())
         given = _overrides(preset, jobs, task, name)
@@ -130,6 +133,19 @@ def _run_cell(task: str, name: str, seed: int, preset: Preset, run_dir: Path, jo
         run.init_from = str(source_dir)
     train(run, resume=(run_dir / "config.json").exists())
     return task, name, seed
+
+
+def start_over_if_lost(run_dir: Path, cell: str) -> None:
+    """An unfinished cell whose folder holds epochs but no checkpoint lost the machine that trained it (only
+    finished cells are committed, and never their checkpoints): its epochs cannot be resumed, so the cell
+    starts again from nothing, and says so. `train --resume` refuses the same folder, to keep a user's epochs."""
+    if (run_dir / "checkpoint.pt").exists() or not (run_dir / "config.json").exists():
+        return
+    epochs = len(runs.read_metrics(run_dir))
+    if epochs:
+        print(f"cell {cell} starts again: its folder holds {epochs} epoch{'s' if epochs > 1 else ''} but no "
+              "checkpoint (trained on a machine that is gone)", flush=True)
+        shutil.rmtree(run_dir)
 
 
 def finished(run_dir: Path, budget: dict) -> bool:

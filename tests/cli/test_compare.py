@@ -27,6 +27,18 @@ def test_compare_smoke_writes_report_and_resumes(tmp_path):
     res = cli("compare", "--preset", "smoke", "--out", str(out), timeout=600)
     assert res.returncode == 0, res.stderr
     assert (out / "runs" / "FetchReach__ddpg_her__0" / "metrics.csv").read_text() == before
+    # a lost machine: an unfinished cell came back with its epochs but without its checkpoint; it starts again
+    # (and ends as it would have: the same metrics), where `train --resume` would refuse to lose the epochs
+    cell = out / "runs" / "FetchReach__ddpg_her__0"
+    config = json.loads((cell / "config.json").read_text())
+    (cell / "config.json").write_text(json.dumps({**config, "finished": False}))
+    (cell / "metrics.csv").write_text("\n".join(before.splitlines()[:2]) + "\n")
+    res = cli("compare", "--preset", "smoke", "--out", str(out), timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert "FetchReach/ddpg_her/seed 0 starts again: its folder holds 1 epoch but no checkpoint" in res.stdout
+    timed = ("wall_s", "cpu_s")
+    rows = [{k: v for k, v in r.items() if k not in timed} for r in csv.DictReader((cell / "metrics.csv").open())]
+    assert rows == [{k: v for k, v in r.items() if k not in timed} for r in csv.DictReader(before.splitlines())]
 
 
 def test_compare_refuses_a_folder_of_another_kind(tmp_path):
