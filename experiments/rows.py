@@ -3,6 +3,8 @@ starts from. A grid names its rows in one string each:
 
     ddpg_her                    the agent with its default set (`tuned` where it ships one)
     ddpg_her@baselines          ... with a named set of agents/settings/<agent>.toml
+    ddpg_her@study/best.toml    ... with the one set of a settings file of your own (`testbed tune` writes one;
+                                FILE.toml:NAME picks a set of a file that holds several)
     ddpg_her@tuned+grasp_starts=0.5     ... and fields of its own (training aids belong here, in the name)
     bc>ddpg_her@finetune        bc trained first on the grid's demos, then ddpg_her from its policy
 
@@ -48,8 +50,9 @@ class Row:
 
     @property
     def slug(self) -> str:
-        """The row's name as a folder name: > becomes `_then_`, + becomes `_with_`."""
-        return self.name.replace(">", "_then_").replace("+", "_with_")
+        """The row's name as a folder name: > becomes `_then_`, + becomes `_with_`, and the / and : of a
+        settings file's path become `_`."""
+        return self.name.replace(">", "_then_").replace("+", "_with_").replace("/", "_").replace(":", "_")
 
     def own_overrides(self) -> list[str]:
         """The set choice and the row's own fields, as the train command line takes them."""
@@ -74,7 +77,12 @@ def _single(text: str, whole: str) -> Row:
     head, *fields = text.split("+")
     agent, _, chosen = head.partition("@")
     spec = get_agent(agent)
-    if "@" in head and chosen not in settings_mod.names(spec.settings_file):
+    if ".toml" in chosen:  # a settings file of the study's own (as `testbed tune` writes): FILE.toml[:NAME]
+        try:
+            settings_mod.locate(spec.settings_file, chosen)
+        except UserError as e:
+            raise UserError(f"row {whole!r}: {e}") from None
+    elif "@" in head and chosen not in settings_mod.names(spec.settings_file):
         raise UserError(f"row {whole!r}: agent {agent!r} has no settings set {chosen!r}; its sets: "
                         f"{', '.join(settings_mod.names(spec.settings_file))}")
     for f in fields:

@@ -31,6 +31,23 @@ def test_bad_rows_are_one_line(text, message):
         parse_row(text)
 
 
+def test_a_row_may_take_its_settings_from_a_file_of_the_study(tmp_path, monkeypatch):
+    """agent@FILE.toml: the one set of a settings file (as `testbed tune` writes its best.toml)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "study").mkdir()
+    (tmp_path / "study" / "best.toml").write_text('[best."Fetch*"]\nbatch_size = 512\n')
+    row = parse_row("ddpg_her@study/best.toml+n_step=3")
+    assert row.settings == "study/best.toml" and row.own_overrides() == ["settings=study/best.toml", "n_step=3"]
+    assert row.slug == "ddpg_her@study_best.toml_with_n_step=3" and "/" not in row.slug
+    assert parse_row("ddpg_her@study/best.toml:best").settings == "study/best.toml:best"
+    for text, message in (("ddpg_her@study/none.toml", "no settings file study/none.toml"),
+                          ("ddpg_her@study/best.toml:worst", "has no set 'worst'; its sets: best")):
+        with pytest.raises(UserError, match=f"row '{text}': settings="):
+            parse_row(text)
+        with pytest.raises(UserError, match=message):
+            parse_row(text)
+
+
 def test_mpc_value_is_two_rows_named_by_its_shaping():
     row = parse_row("mpc_value@tuned")
     config = {"agent": "mpc_value", "agent_config": {"test_policy": "actor", "side_test": 20, "shaping": "reach"}}
