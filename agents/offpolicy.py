@@ -94,6 +94,11 @@ class OffPolicyConfig:
     (TD3/SAC)"""
     min_over: Annotated[int, between(0, 64)] = 0
     """TD3/SAC: the target takes the minimum over this many randomly drawn critics (REDQ: 2); 0 = over all"""
+    precision: Annotated[str, one_of("fp32", "bf16")] = "fp32"
+    """the updates' matrix products: fp32, or bf16 (torch.autocast; weights, gradients and Adam stay fp32).
+    bf16 pays only on a CPU with bf16 instructions (avx512_bf16 or amx_bf16 in /proc/cpuinfo: there a tuned
+    ddpg_her FetchPush update took 5.8 ms against 14.9) or on a GPU; elsewhere it is slower. Acting and the
+    tests stay fp32"""
     quantiles: Annotated[int, between(1, 1_000)] = 25
     """TQC: atoms of the return each distributional critic predicts"""
     drop_quantiles: Annotated[int, between(0, 1_000)] = 2
@@ -319,7 +324,12 @@ class OffPolicyAgent:
     def update_on(self, s: Sample) -> dict[str, float]:
         """One gradient step of the critic(s) and, when due, the actor on sample s; returns losses (with what
         `after_update` adds). The critic loss, summed over critics, is the mean over rows of
-        weights * sum over targets of weight_k * (Q(x, a) - y_k)^2."""
+        weights * sum over targets of weight_k * (Q(x, a) - y_k)^2 (the rule's td_errors). With precision
+        bf16 the step's matrix products run in bfloat16 (torch.autocast; weights and Adam stay fp32)."""
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16"):
+            return self._step_on(s)
+
+    def _step_on(self, s: Sample) -> dict[str, float]:
         x, x2, a, r = self.tensors(s.batch)
         targets = [(1.0, self.td_target(x2, r, self.on_device(s.discount)))]
         for term in s.more:
@@ -344,7 +354,8 @@ class OffPolicyAgent:
                 actor_loss, extra, logged = self.actor_loss(x, a)
             self.actor_step(actor_loss, extra, grads)
             losses |= logged
-        return losses | self.after_update(Updated(s.slots, (q[0] - values(targets[0][1], 1)).detach(), action_grad))
+        td = (q[0] - values(targets[0][1], 1)).detach().float()
+        return losses | self.after_update(Updated(s.slots, td, None if action_grad is None else action_grad.float()))
 
     def on_device(self, v: float | np.ndarray) -> float | torch.Tensor:
         """A per-row array (N,) as a tensor on the agent's device; a float stays a float."""

@@ -51,6 +51,11 @@ def test_td3_sac_and_tqc_her_solve_fetch_reach_within_5000_steps(agent, tmp_path
     assert _reached(rows, 0.9, 5000), [(r["env_steps"], r["test_success_rate"]) for r in rows]
 
 
+def test_ddpg_her_in_bf16_solves_fetch_reach_within_5000_steps(tmp_path):
+    rows = _train("FetchReach", "ddpg_her", tmp_path, Budget(env_steps=5000, success=0.9), "precision=bf16")
+    assert _reached(rows, 0.9, 5000), [(r["env_steps"], r["test_success_rate"]) for r in rows]
+
+
 def test_emulated_workers_learn_fetch_reach(tmp_path):
     """Two baselines workers in one process (4 envs per cycle, batch 2 x 256) solve FetchReach as one does."""
     rows = _train("FetchReach", "ddpg_her", tmp_path, Budget(env_steps=6000, success=0.9), "settings=workers2")

@@ -186,6 +186,24 @@ def test_tqc_targets_pool_the_critics_atoms_and_drop_the_top_ones():
         check_reads("td3", OffPolicyConfig(quantiles=5))
 
 
+def test_bf16_precision_runs_the_updates_products_in_bfloat16_and_keeps_the_weights_fp32():
+    seen = []
+    agent = OffPolicyAgent(REACH, OffPolicyConfig(precision="bf16", batch_size=64), "td3")
+    agent.nets.critic.qs[0][0].register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    with Collector(REACH, 2, 0, seed=0) as c:
+        agent.observe(c.rollout(lambda o: np.random.uniform(-1, 1, (2, 4)).astype(np.float32)))
+    before = [p.detach().clone() for p in agent.nets.critic.parameters()]
+    losses = agent.update()
+    assert seen and set(seen) == {torch.bfloat16} and np.isfinite(losses["critic_loss"])
+    assert all(p.dtype == torch.float32 for p in agent.nets.parameters())
+    assert any(not torch.equal(b, p) for b, p in zip(before, agent.nets.critic.parameters()))  # it learnt
+    acted = []
+    agent.nets.actor.net[0].register_forward_hook(lambda m, i, o: acted.append(o.dtype))
+    agent.act({"observation": np.zeros((2, REACH.obs_dim), np.float32),
+               "desired_goal": np.zeros((2, REACH.goal_dim), np.float32)}, explore=False)
+    assert acted == [torch.float32]  # acting (and the tests) stay fp32
+
+
 def test_device_is_one_run_setting_checked_up_front(tmp_path):
     from pathlib import Path
 
