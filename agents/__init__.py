@@ -28,17 +28,24 @@ class PlainReplayConfig(OffPolicyConfig):
     """relabelling strategy: future, final, episode, none"""
 
 
-def _offpolicy(rule: str):
-    return lambda task, cfg, seed: OffPolicyAgent(task, cfg, rule, seed)
+PLAIN_RULES = {"ddpg": "ddpg", "ddpg_her": "ddpg", "td3_her": "td3", "sac_her": "sac", "tqc_her": "tqc"}
+"""the plain off-policy agents, each one rule on the shared update"""
+
+
+def _offpolicy(agent: str):
+    return lambda task, cfg, seed: OffPolicyAgent(task, cfg, PLAIN_RULES[agent], seed)
 
 
 for _spec in [
     AgentSpec("ddpg", "model-free", "DDPG, plain replay (no HER)", PlainReplayConfig, _offpolicy("ddpg")),
-    AgentSpec("ddpg_her", "model-free", "DDPG + HER, openai/baselines defaults", OffPolicyConfig, _offpolicy("ddpg")),
-    AgentSpec("td3_her", "model-free", "TD3 + HER (twin critics, delayed actor)", OffPolicyConfig, _offpolicy("td3")),
-    AgentSpec("sac_her", "model-free", "SAC + HER (entropy-tuned Gaussian actor)", OffPolicyConfig, _offpolicy("sac")),
+    AgentSpec("ddpg_her", "model-free", "DDPG + HER, openai/baselines defaults", OffPolicyConfig,
+              _offpolicy("ddpg_her")),
+    AgentSpec("td3_her", "model-free", "TD3 + HER (twin critics, delayed actor)", OffPolicyConfig,
+              _offpolicy("td3_her")),
+    AgentSpec("sac_her", "model-free", "SAC + HER (entropy-tuned Gaussian actor)", OffPolicyConfig,
+              _offpolicy("sac_her")),
     AgentSpec("tqc_her", "model-free", "TQC + HER: SAC with 2 distributional critics, the top atoms dropped from "
-              "the target (Kuznetsov et al. 2020)", OffPolicyConfig, _offpolicy("tqc")),
+              "the target (Kuznetsov et al. 2020)", OffPolicyConfig, _offpolicy("tqc_her")),
     AgentSpec("ppo", "model-free", "PPO (GAE, clipped objective), goal-conditioned", PPOConfig,
               lambda task, cfg, seed: PPOAgent(task, cfg, seed)),
     AgentSpec("bc", "imitation", "goal-conditioned behaviour cloning from a Minari dataset (--demos ID)", BCConfig,
@@ -82,8 +89,7 @@ MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", 
 for _name, _memory in MEMORY.items():
     register_agent(replace(AGENTS[_name], memory=_memory))
 
-RULE_OF = {"ddpg": "ddpg", "ddpg_her": "ddpg", "td3_her": "td3", "sac_her": "sac", "tqc_her": "tqc", "her_bc": "ddpg",
-           "ddpgfd": "ddpg", "rlpd": "sac"}
+RULE_OF = {**PLAIN_RULES, "her_bc": HerBCAgent.rule_name, "ddpgfd": DDPGfDAgent.rule_name, "rlpd": RLPDAgent.rule_name}
 """the learning rule of each off-policy agent (mpc_value's is its `rule` setting)"""
 for _name, _rule in RULE_OF.items():
     register_agent(replace(AGENTS[_name], check=partial(check_reads, _rule)))

@@ -59,10 +59,13 @@ class DDPGfDConfig(OffPolicyConfig):
 class DDPGfDAgent(OffPolicyAgent):
     """DDPG + HER + prioritised replay with permanent demos, n-step loss, L2, demo pretraining."""
 
+    rule_name = "ddpg"
+    """its learning rule (agents/rules.py)"""
+
     wants_action_grad = True
 
     def __init__(self, task: Task, cfg: DDPGfDConfig, seed: int = 0) -> None:
-        super().__init__(task, cfg, "ddpg", seed)
+        super().__init__(task, cfg, self.rule_name, seed)
         episodes = load_demos(task, cfg.demos)
         self.demos = demo_replay(task, episodes)
         self.n_demo = self.demos.n_transitions

@@ -59,8 +59,11 @@ class HerBCConfig(OffPolicyConfig):
 class HerBCAgent(OffPolicyAgent):
     """DDPG + HER + BC loss with Q-filter on a demo batch."""
 
+    rule_name = "ddpg"
+    """its learning rule (agents/rules.py)"""
+
     def __init__(self, task: Task, cfg: HerBCConfig, seed: int = 0) -> None:
-        super().__init__(task, cfg, "ddpg", seed)
+        super().__init__(task, cfg, self.rule_name, seed)
         episodes = load_demos(task, cfg.demos)  # fails here, before any training, on a bad dataset
         if cfg.demo_resets and episodes.states is None:
             raise UserError(f"demo_resets needs demos with recorded MuJoCo states; {cfg.demos!r} has none "

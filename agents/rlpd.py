@@ -47,8 +47,11 @@ class RLPDConfig(OffPolicyConfig):
 class RLPDAgent(OffPolicyAgent):
     """SAC + HER + a LayerNorm critic ensemble, every batch half demos, half own data."""
 
+    rule_name = "sac"
+    """its learning rule (agents/rules.py)"""
+
     def __init__(self, task: Task, cfg: RLPDConfig, seed: int = 0) -> None:
-        super().__init__(task, cfg, "sac", seed)
+        super().__init__(task, cfg, self.rule_name, seed)
         self.cfg: RLPDConfig = cfg
         episodes = load_demos(task, cfg.demos)  # fails here, before any training, on a bad dataset
         self.demos = demo_replay(task, episodes)
