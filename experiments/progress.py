@@ -15,9 +15,10 @@ class GridProgress:
     """Counts a grid's cells by state and prints one line whenever the counts change.
 
     The ETA goes at the pace of the finished cells, weighted by what each cell is expected to cost
-    (`weights`, e.g. the dry run's CPU-hours; 1 each when not given): elapsed x (weight of the cells not
-    finished / weight of those finished). Until a cell finishes it is the weights' CPU-hours over `jobs`
-    (the measured rates of experiments/rates.toml), when both are given; else there is none."""
+    (`weights`, e.g. the dry run's CPU-hours; 1 each when not given): elapsed x (weight of the cells left /
+    weight of those done); a failed cell is neither (this driver does not run it again). Until a cell
+    finishes it is the weights' CPU-hours over `jobs` (the measured rates of experiments/rates.toml), when
+    both are given; else there is none."""
 
     def __init__(self, total: int, say: Callable[[str], Any], clock: Callable[[], float] = time.monotonic,
                  weights: dict[Cell, float] | None = None, jobs: int = 0) -> None:
@@ -57,18 +58,19 @@ class GridProgress:
         return self.total - len(self.done) - len(self.failed) - len(self.running)
 
     def eta_s(self) -> float | None:
-        finished = self.done | set(self.failed)
-        if len(finished) == self.total:
+        if len(self.done) + len(self.failed) == self.total:
             return None
-        if not finished:  # no pace yet: the measured rates' CPU-hours shared by the jobs, less the time spent
-            if not (self.jobs and self.weights):
+        dropped = sum(self.weights.get(c, 1.0) for c in self.failed)  # not run again by this driver: neither work
+        if not self.done:  # left nor pace (a bad cell fails at once). No pace yet: the measured rates' CPU-hours
+            if not (self.jobs and self.weights):  # shared by the jobs, less the time spent
                 return None
-            return max(0.0, sum(self.weights.values()) * 3600.0 / self.jobs - (self.clock() - self.start))
+            left = sum(self.weights.values()) - dropped
+            return max(0.0, left * 3600.0 / self.jobs - (self.clock() - self.start))
         everything = sum(self.weights.values()) + (self.total - len(self.weights))  # unweighted cells count 1
-        behind = sum(self.weights.get(c, 1.0) for c in finished)
+        behind = sum(self.weights.get(c, 1.0) for c in self.done)
         if behind <= 0:  # only cells that had nothing left (a resumed grid): no pace yet
             return None
-        return max(0.0, everything - behind) * (self.clock() - self.start) / behind
+        return max(0.0, everything - behind - dropped) * (self.clock() - self.start) / behind
 
     def line(self) -> str:
         eta = self.eta_s()

@@ -28,8 +28,8 @@ def test_counts_and_an_eta_at_the_pace_of_the_finished_cells_weighted_by_their_c
     clock.t = 270.0
     progress.update(failed=(B, "RuntimeError: boom"))
     assert lines[-2] == f"cell {B[0]}/{B[1]}/seed {B[2]} failed: RuntimeError: boom"
-    assert progress.eta_s() == 1.0 * 270.0 / 9.0
-    assert lines[-1] == "cells: 1/3 done, 0 running, 1 failed, 1 queued; ETA 30 s"
+    assert progress.eta_s() == 1.0 * 270.0 / 1.0  # C left, at A's pace over the driver's time; B is neither
+    assert lines[-1] == "cells: 1/3 done, 0 running, 1 failed, 1 queued; ETA 4 min"
     n = len(lines)
     progress.update(running=set())  # no change: no new line
     assert len(lines) == n
