@@ -287,6 +287,18 @@ def split_overrides(pairs: list[str], classes: dict[str, type]) -> dict[str, dic
     return out
 
 
+def upgraded(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+    """Stored settings of cls from an older run folder, in today's form: a part held as one string
+    "population=64,horizon=5" (before parts were tables) becomes the table it meant. Other values as given."""
+    out = dict(values)
+    for prefix, (field, _) in parts(cls).items():
+        held = out.get(field)
+        if isinstance(held, str):
+            pairs = [f"{prefix}.{pair.strip()}" for pair in held.split(",") if pair.strip()]
+            out[field] = split_overrides(pairs, {"it": cls})["it"].get(field, {})
+    return out
+
+
 def field_docs(cls: type) -> dict[str, str]:
     """The docstring written under each field of a dataclass (and of its dataclass bases)."""
     docs: dict[str, str] = {}

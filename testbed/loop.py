@@ -16,7 +16,7 @@ import torch
 from testbed import grasp, runs
 from testbed import settings as settings_mod
 from testbed.collect import Collector
-from testbed.config import FRACTION, at_least, between, build, config_class, one_of, split_overrides, to_dict
+from testbed.config import FRACTION, at_least, between, build, config_class, one_of, split_overrides, to_dict, upgraded
 from testbed.errors import MISFIT, UserError
 from testbed.policy import save_policy
 from testbed.registry import AgentSpec, get_agent
@@ -190,7 +190,7 @@ def run_from_config(cfg: dict[str, Any], run_dir: Path) -> Run:
         spec = get_agent(cfg["agent"])
         budget = recorded_budget(cfg["budget"], run_dir)
         return Run(get_task(cfg["task"]), spec, cfg["seed"], build(TrainConfig, cfg["train"], "train"),
-                   build(spec.config_cls, cfg["agent_config"], cfg["agent"]),
+                   build(spec.config_cls, upgraded(spec.config_cls, cfg["agent_config"]), cfg["agent"]),
                    budget, run_dir, cfg.get("init_from"),
                    cfg.get("settings", settings_mod.NONE), tuple(cfg.get("settings_applied", ())))
     except KeyError as e:

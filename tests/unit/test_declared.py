@@ -333,6 +333,21 @@ def test_a_settings_file_sets_a_part_as_a_table(tmp_path):
     assert set(run.settings_applied) == {"planner.population=48", "model.hidden=64"}
 
 
+def test_a_run_folder_from_before_parts_were_tables_loads(tmp_path):
+    """Older config.json files held a part as one string ("population=8,horizon=5"): read as the table it means."""
+    from testbed.loop import run_from_config
+
+    config = resolve("FetchPush", "mpc_mlp", 0, ["planner.population=8", "model.hidden=16"], Budget(epochs=1),
+                     tmp_path).config()
+    old = {**config, "agent_config": {**config["agent_config"], "planner_settings": "population=8, horizon=5",
+                                      "model_settings": "hidden=16"}}
+    run = run_from_config(old, tmp_path)
+    assert run.agent_cfg.planner_settings == {"population": 8, "horizon": 5}
+    assert run.agent_cfg.model_settings == {"hidden": 16}
+    with pytest.raises(UserError, match="unknown setting 'planner.crowd'"):
+        run_from_config({**old, "agent_config": {**old["agent_config"], "planner_settings": "crowd=8"}}, tmp_path)
+
+
 def test_settings_table_shows_the_parts_fields():
     from tests.helpers import cli
 
