@@ -50,6 +50,10 @@ def _note(g: Group, preset: Preset) -> str:
     notes = []
     if g.row.name in preset.stop_early:
         notes.append(f"stopped early at {preset.stop_early[g.row.name]:,} of {preset.task_steps(g.task):,} env steps")
+    seeds_on = {m: [str(c.seed) for c in g.done if c.machine == m] for m in sorted({c.machine for c in g.done})}
+    if len(seeds_on) > 1:  # CPU-hours of different CPUs are not one figure: say which seeds ran where
+        on = "; ".join(f"{m} (seed{'s' * (len(s) > 1)} {', '.join(s)})" for m, s in seeds_on.items())
+        notes.append(f"CPU-hours from {len(seeds_on)} machines: {on}")
     running = len(g.curves) - len(g.done)
     if running:
         notes.append(f"{running} run(s) not finished yet (drawn, not counted)")

@@ -40,6 +40,8 @@ class Curve:
     """(n,) the process's CPU seconds, where the run logged them and stepped its envs in-process"""
     pretrain_cpu_s: float = 0.0
     """CPU seconds of the run it started from (bc pretraining)"""
+    machine: str = "unrecorded"
+    """the machine it trained on (config.json's machine: CPU, cores, instruction sets), for its CPU-hours"""
 
     @property
     def final(self) -> float:
@@ -114,7 +116,18 @@ def _curve(seed: int, rows: list[dict[str, Any]], column: str, config: dict[str,
     in_process = int(config.get("train", {}).get("n_workers", 1)) == 0
     cpu = np.array([float(r["cpu_s"]) for r in kept]) if in_process and all("cpu_s" in r for r in kept) else None
     return Curve(seed, np.array([float(r["env_steps"]) for r in kept]), success,
-                 np.array([float(r.get("wall_s", 0.0)) for r in kept]), _cpus(config), finished, cpu)
+                 np.array([float(r.get("wall_s", 0.0)) for r in kept]), _cpus(config), finished, cpu,
+                 machine=machine_label(config))
+
+
+def machine_label(config: dict[str, Any]) -> str:
+    """A run's machine in a few words ("AMD EPYC, 2 cores, avx2"), or "unrecorded" (runs from before it was
+    kept)."""
+    m = config.get("machine")
+    if not isinstance(m, dict):
+        return "unrecorded"
+    isa = m.get("isa") or []
+    return f"{m.get('cpu') or 'a CPU'}, {m.get('cores')} cores, {isa[-1] if isa else 'no avx2'}"
 
 
 def load(preset: Preset, report_dir: Path) -> list[Group]:

@@ -125,8 +125,26 @@ def _atomic_write(path: Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
+SPEED_ISA = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+"""the instruction sets that set how fast torch's products run, as /proc/cpuinfo names them"""
+
+
+def machine() -> dict[str, Any]:
+    """The machine a run trains on, so CPU-hours from different machines are not compared unawares: the CPU's
+    model name, its cores, and which of SPEED_ISA it has (from /proc/cpuinfo; empty where there is none)."""
+    model, flags = "", set()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not model:
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    return {"cpu": model, "cores": os.cpu_count(), "isa": [f for f in SPEED_ISA if f in flags]}
+
+
 def provenance() -> dict[str, Any]:
-    """Package versions and the git commit of the working tree (None outside a git checkout)."""
+    """Package versions, the git commit of the working tree (None outside a git checkout) and the machine."""
     versions = {}
     for p in PACKAGES:
         try:
@@ -140,7 +158,7 @@ def provenance() -> dict[str, Any]:
         ).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         commit = None
-    return {"versions": versions, "git_commit": commit}
+    return {"versions": versions, "git_commit": commit, "machine": machine()}
 
 
 def write_config(run_dir: Path, config: dict[str, Any]) -> None:

@@ -78,6 +78,21 @@ def test_unfinished_runs_are_drawn_not_counted(tmp_path):
     assert "| 2 of 3 (!) |" in md and "1 run(s) not finished yet" in md and "fewer than 3 finished seeds" in md
 
 
+def test_a_row_whose_seeds_ran_on_different_machines_says_so(tmp_path):
+    """CPU-hours of different CPUs are not one figure: the row's note names each machine and its seeds."""
+    grid = make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "seeds": "0-2", "steps": 4000})
+    new = {"cpu": "AMD EPYC", "cores": 2, "isa": ["avx2", "avx512f", "avx512_bf16"]}
+    for seed in (0, 1, 2):
+        _fake_run(cell_dir(tmp_path, "FetchReach", "ddpg_her", seed), [0.5, 1.0, 1.0, 1.0],
+                  **({"machine": new} if seed == 2 else {}))
+    write_report(grid, tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    assert "CPU-hours from 2 machines: AMD EPYC, 2 cores, avx512_bf16 (seed 2); unrecorded (seeds 0, 1)" in md
+    from testbed import runs
+
+    assert runs.machine()["cores"] >= 1 and "machine" in runs.provenance()
+
+
 def test_runs_stopped_by_until_hold_their_success_to_the_budget(tmp_path):
     grid = make_grid("t", {"tasks": ["FetchReach"], "agents": ["ddpg_her"], "seeds": "0-2", "steps": 4000,
                            "until": 1.0})
