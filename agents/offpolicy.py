@@ -90,8 +90,8 @@ class OffPolicyConfig:
     init_alpha: Annotated[float, above(0)] = 0.1
     """SAC: initial entropy temperature (tuned towards entropy -|A| afterwards)"""
     n_critics: Annotated[int, between(0, 64)] = 0
-    """critics: 0 = the algorithm's own (DDPG 1, TD3/SAC/TQC 2); more makes a REDQ-style ensemble
-    (TD3/SAC)"""
+    """critics: 0 = the algorithm's own (DDPG 1, TD3/SAC/TQC 2); more makes a REDQ-style ensemble (TD3/SAC)
+    or pools more critics' atoms (TQC; the paper's 5)"""
     min_over: Annotated[int, between(0, 64)] = 0
     """TD3/SAC: the target takes the minimum over this many randomly drawn critics (REDQ: 2); 0 = over all"""
     precision: Annotated[str, one_of("fp32", "bf16")] = "fp32"
