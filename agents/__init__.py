@@ -82,7 +82,7 @@ for _name, _steps in EPOCH_STEPS.items():
 
 MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd"),
                           offpolicy.memory_bytes),
-                    "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
+          "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
           "pilco": memory.pilco,
           **dict.fromkeys(("mpc_mlp", "mpc_ensemble", "mpc_oracle"), memory.mpc)}
 """what each agent holds once built and full, checked before a run starts"""

@@ -285,8 +285,9 @@ class OffPolicyAgent:
                 q_start = target_min(self.targets.critic(x2, self.rule.act(self.start, x2, False)), self.cfg)
                 v2 = torch.where(q_start > q2, q_start, v2)
             if v2.ndim == 2:  # target atoms (N, K) of a distributional critic: one return per atom
-                reward, discount = reward.unsqueeze(-1), discount if isinstance(discount, float) else \
-                    discount.unsqueeze(-1)
+                reward = reward.unsqueeze(-1)
+                if isinstance(discount, torch.Tensor):
+                    discount = discount.unsqueeze(-1)
             return (reward + discount * v2).clamp(*self.target_range)
 
     def critic_step(self, loss: torch.Tensor) -> None:

@@ -187,9 +187,13 @@ class SAC:
     def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
         self.target_entropy = -float(act_dim)
         actor = SquashedGaussianActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
-        check_min_over(cfg, n_critics(cfg, 2))
-        critics = Critics(inp, act_dim, hidden, n_critics(cfg, 2), cfg.critic_layernorm)
+        critics = self.make_critics(inp, act_dim, hidden, cfg)
         return Nets(actor, critics, log_alpha=torch.log(torch.tensor(cfg.init_alpha)))
+
+    def make_critics(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> nn.Module:
+        """Twin critics, or with n_critics > 2 a REDQ ensemble."""
+        check_min_over(cfg, n_critics(cfg, 2))
+        return Critics(inp, act_dim, hidden, n_critics(cfg, 2), cfg.critic_layernorm)
 
     def make_extra_opt(self, nets: Nets, cfg: Any) -> torch.optim.Optimizer:
         return torch.optim.Adam([nets.log_alpha], lr=cfg.lr_actor)
@@ -233,7 +237,7 @@ class TQC(SAC):
     reads = SAC.reads | {"quantiles", "drop_quantiles"}
     n_critics = 2
 
-    def make_nets(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> Nets:
+    def make_critics(self, inp: int, act_dim: int, hidden: tuple[int, ...], cfg: Any) -> nn.Module:
         if cfg.min_over:
             raise UserError("min_over: tqc drops its critics' top atoms, not whole critics; drop min_over")
         if cfg.ibrl:
@@ -241,12 +245,9 @@ class TQC(SAC):
         if cfg.drop_quantiles >= cfg.quantiles:
             raise UserError(f"drop_quantiles={cfg.drop_quantiles} would drop every one of the {cfg.quantiles} "
                             "atoms per critic; give drop_quantiles < quantiles")
-        self.target_entropy = -float(act_dim)
-        actor = SquashedGaussianActor(inp, act_dim, hidden, ACTIVATIONS[cfg.activation])
-        critics = QuantileCritics(inp, act_dim, hidden, n_critics(cfg, self.n_critics), cfg.quantiles,
-                                  cfg.critic_layernorm)
-        self.drop = cfg.drop_quantiles * len(critics.qs)
-        return Nets(actor, critics, log_alpha=torch.log(torch.tensor(cfg.init_alpha)))
+        n = n_critics(cfg, self.n_critics)
+        self.drop = cfg.drop_quantiles * n
+        return QuantileCritics(inp, act_dim, hidden, n, cfg.quantiles, cfg.critic_layernorm)
 
     def predict(self, nets: Nets, x: Tensor, a: Tensor) -> Tensor:
         return nets.critic.atoms(x, a)
