@@ -46,8 +46,8 @@ def train(task: str, agent: str, *, seed: int = 0, steps: int | None = None, epo
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise UserError(f"out {run_dir} already exists and is not empty; choose another folder")
     prefix = {field: name for name, (field, _) in parts(get_agent(agent).config_cls).items()}  # planner_settings
-    dotted = {f"{prefix[k]}.{f}": x for k, v in settings.items() if k in prefix for f, x in v.items()}
-    overrides = as_overrides(flat({"n_workers": 0, **{k: v for k, v in settings.items() if k not in prefix}, **dotted}))
+    plain = {"n_workers": 0, **{k: v for k, v in settings.items() if k not in prefix}}
+    overrides = as_overrides(flat(plain) | flat({prefix[k]: v for k, v in settings.items() if k in prefix}))
     run = resolve(task, agent, check_seed(seed), overrides + ([f"demos={demos}"] if demos else []), budget, run_dir)
     run_training(run)
     return run_dir
@@ -55,9 +55,10 @@ def train(task: str, agent: str, *, seed: int = 0, steps: int | None = None, epo
 
 def compare(preset: str = "families", *, out: str | Path | None = None, jobs: int = 0, **settings: Any
             ) -> list[dict[str, str]]:
-    """Run a compare preset as `testbed compare --preset` does (settings: field=value for every run, given as
-    train's are) and return the rows of its results.csv (one per run and test policy). Its cells run in worker
-    processes: call it under `if __name__ == "__main__":` in a script, as Python's multiprocessing asks."""
+    """Run a compare preset as `testbed compare --preset` does (settings: field=value for every run, a part's
+    fields by their dotted names) and return the rows of its results.csv (one per run and test policy). Its
+    cells run in worker processes: call it under `if __name__ == "__main__":` in a script, as Python's
+    multiprocessing asks."""
     import csv
     import os
 
