@@ -17,7 +17,7 @@ Shapes: D observation, G goal, A action, H planning horizon, M proposals.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import field
+from dataclasses import field, replace
 from typing import Annotated, Any
 
 import numpy as np
@@ -78,6 +78,13 @@ class MPCValueConfig(OffPolicyConfig):
     """what the deterministic policy (test episodes, `testbed eval`, `demos collect --expert`) acts with:
     plan (MPC on the model, scored by the critic) or actor (the HER actor alone, as ddpg_her tests; the
     plans still collect the training data)"""
+    test_search: Annotated[float, at_least(0)] = 0.0
+    """std of the deterministic plans' search around the actor (test episodes, `testbed eval`, expert demos):
+    > 0 scores test_proposals actor rollouts with this noise and starts iCEM at this std, so those plans refine
+    the actor's sequence, where training plans explore (bench/RESULTS.md, chapter 2); 0: they search as the
+    training plans do"""
+    test_proposals: Annotated[int, between(1, 100_000)] = 64
+    """actor rollouts scored in every deterministic plan when test_search > 0"""
     side_test: Annotated[int, between(0, 100_000)] = 10
     """episodes per epoch that test the policy test_policy does not name, on reset seeds of their own (the
     main test's episodes stay the same), logged as test_success_actor or test_success_plan; 0 = none"""
@@ -100,7 +107,7 @@ class MPCValueAgent(OffPolicyAgent):
         self.cfg: MPCValueConfig = cfg
         self.model = make_model(cfg.model, task, part(cfg, "model_settings"), seed)
         self.planner_cfg: ICEMConfig = part(cfg, "planner_settings")
-        self.planners: list[ICEM] = []
+        self.planners: dict[bool, list[ICEM]] = {False: [], True: []}  # by whether they search near the actor
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.fitted = False
         self.cycles = 0
@@ -122,21 +129,31 @@ class MPCValueAgent(OffPolicyAgent):
         episode_start = bool(obs["step"][0] == 0) if "step" in obs else False
         if not self.fitted or not plan:
             return super().act(obs, explore=explore)
-        if len(self.planners) != b:
-            self.planners = [ICEM(self.planner_cfg, self.task.act_dim, self.seed_of(i)) for i in range(b)]
-        elif episode_start:
-            for p in self.planners:
-                p.reset()
-        proposals = self.proposals(obs["observation"], obs["desired_goal"])
-        for planner, seqs in zip(self.planners, proposals):
+        search = not explore and self.cfg.test_search > 0
+        planners = self.planners_for(b, search, episode_start)
+        m, noise = (self.cfg.test_proposals, self.cfg.test_search) if search else \
+            (self.cfg.proposals, self.cfg.proposal_noise)
+        for planner, seqs in zip(planners, self.proposals(obs["observation"], obs["desired_goal"], m, noise)):
             planner.propose(seqs)
         cost = make_batched_cost(self.model, self.task, obs["observation"], obs["desired_goal"], self.cfg.particles,
                                  self.cfg.shaping, self.gen, gamma=self.gamma,
                                  terminal=lambda s, g: self.value_scale(b) * self.value(s, g))
-        actions = plan_together([p.steps() for p in self.planners], cost)[:, 0]
+        actions = plan_together([p.steps() for p in planners], cost)[:, 0]
         if explore:
             actions = self.explore(actions, obs)
         return actions.astype(np.float32)
+
+    def planners_for(self, n_envs: int, search: bool, episode_start: bool) -> list[ICEM]:
+        """One iCEM per env, warm-started along its episode (reset at an episode's start); the plans that search
+        near the actor (test_search) have their own, whose std starts at test_search."""
+        planners = self.planners[search]
+        if len(planners) != n_envs:
+            cfg = replace(self.planner_cfg, init_std=self.cfg.test_search) if search else self.planner_cfg
+            planners[:] = [ICEM(cfg, self.task.act_dim, self.seed_of(i)) for i in range(n_envs)]
+        elif episode_start:
+            for p in planners:
+                p.reset()
+        return planners
 
     def value_scale(self, n_envs: int) -> float:
         """The critic's weight now: value_weight, ramped up over the first value_ramp env steps of training."""
@@ -162,18 +179,18 @@ class MPCValueAgent(OffPolicyAgent):
         return self.nets.critic(x, self.nets.actor(x)).min(0).values.cpu()
 
     @torch.no_grad()
-    def proposals(self, starts: np.ndarray, goals: np.ndarray) -> Tensor:
-        """The actor rolled out in the model for H steps, M times from each of the starts (B, D) towards its
-        goal (B, G), all envs in one batch: (B, M, H, A); proposal 0 of each without noise, the others with
-        proposal_noise on every action."""
-        m, h, b = self.cfg.proposals, self.planner_cfg.horizon, starts.shape[0]
+    def proposals(self, starts: np.ndarray, goals: np.ndarray, m: int, noise_std: float) -> Tensor:
+        """The actor rolled out in the model for H steps, m times from each of the starts (B, D) towards its
+        goal (B, G), all envs in one batch: (B, m, H, A); proposal 0 of each without noise, the others with
+        Gaussian noise of noise_std on every action."""
+        h, b = self.planner_cfg.horizon, starts.shape[0]
         s = torch.as_tensor(starts, dtype=torch.float32).repeat_interleave(m, dim=0)  # (B * M, D)
         g = np.repeat(goals, m, axis=0)
         clean = torch.arange(b * m) % m == 0
         seq = []
         for _ in range(h):
             a = self.nets.actor(self._inputs_t(s, g)).cpu()
-            noise = self.cfg.proposal_noise * torch.randn(a.shape, generator=self.gen)
+            noise = noise_std * torch.randn(a.shape, generator=self.gen)
             a = (a + noise * ~clean[:, None]).clamp(-1.0, 1.0)
             seq.append(a)
             s = self.model.step(s, a, self.gen).float()
