@@ -7,13 +7,14 @@ import pytest
 import torch
 
 import world_models.ensemble
+from agents.mpc_value import MPCValueAgent
 from agents.offpolicy import OffPolicyAgent
 from testbed.collect import Collector
 from testbed.errors import UserError
 from testbed.loop import make_agent, resolve, train
 from testbed.tasks import TASKS
 from testbed.types import Budget
-from world_models.common import NotFittedError
+from world_models.common import NotFittedError, episode_transitions
 from world_models.ensemble import EnsembleConfig
 from world_models.registry import make_model
 
@@ -89,12 +90,42 @@ def test_mpc_value_tests_with_the_actor_alone_when_asked(tmp_path):
         agent.act(obs, explore=True)
 
 
+def test_mpc_value_test_search_keeps_deterministic_plans_near_the_actor(tmp_path):
+    """test_search: a deterministic plan scores only the actor's rollouts beside samples that start within
+    test_search of its warm start (zeros on an episode's first plan), and iCEM refits its spread to the
+    cheapest of those, so with a tiny std the plan stays between zero and the actor's action, at the scale of
+    that action (an untrained actor's: a few hundredths); without it the plans search as widely as training
+    plans (iCEM's std 0.5); exploring keeps the training planners."""
+    def actions(search: list[str]) -> tuple[np.ndarray, np.ndarray, MPCValueAgent]:
+        run = resolve("FetchReach", "mpc_value", 0, [*search, "model.max_epochs=2"], Budget(epochs=1),
+                      tmp_path / str(len(search)))
+        agent = make_agent(run)
+        rng = np.random.default_rng(0)
+        ep = Collector(run.task, n_envs=4, n_workers=0, seed=0).rollout(lambda o: rng.uniform(-1, 1, (4, 4)))
+        agent.model.fit(episode_transitions(ep.obs, ep.actions))
+        agent.fitted = True
+        obs = {"observation": ep.obs[:, 7], "achieved_goal": ep.achieved[:, 7], "desired_goal": ep.desired[:, 7]}
+        return agent.act(obs, explore=False), OffPolicyAgent.act(agent, obs, explore=False), agent
+
+    plan, actor, agent = actions(["test_search=0.000001", "test_proposals=1"])
+    scale = np.linalg.norm(actor, axis=1)  # (4,)
+    assert (np.linalg.norm(plan - actor, axis=1) <= 1.5 * scale).all(), (plan, actor)
+    assert [p.cfg.init_std for p in agent.planners[True]] == [1e-6] * 4 and agent.planners[False] == []
+    agent.act({"observation": np.zeros((4, 10)), "achieved_goal": np.zeros((4, 3)), "desired_goal": np.zeros((4, 3))},
+              explore=True)
+    assert [p.cfg.init_std for p in agent.planners[False]] == [0.5] * 4  # exploring: the training planners
+    plan, actor, agent = actions([])
+    assert (np.linalg.norm(plan - actor, axis=1) > 3 * np.linalg.norm(actor, axis=1)).any(), (plan, actor)
+    assert agent.planners[True] == [] and len(agent.planners[False]) == 4
+
+
 def test_mpc_value_refuses_what_it_cannot_plan_with(tmp_path):
     for bad, needle in ((["rule=sac"], "rule must be one of ddpg, td3"),
                         (["model=gp"], "model must be one of ensemble, mlp"),
                         (["workers=2"], "workers must be 1"), (["proposals=0"], "proposals"),
                         (["test_policy=critic"], "test_policy must be one of plan, actor"),
-                        (["side_test=-1"], "side_test")):
+                        (["side_test=-1"], "side_test"), (["test_search=-0.1"], "test_search"),
+                        (["test_proposals=0"], "test_proposals")):
         with pytest.raises((UserError, ValueError), match=needle):
             resolve("FetchReach", "mpc_value", 0, bad, Budget(epochs=1), tmp_path / "r")
 
