@@ -9,8 +9,10 @@ envs share each model rollout, planners.base.plan_together), and every plan also
 scores `proposals` sequences of the actor rolled out in the model (one clean, the rest with noise). While
 exploring, the planned action gets the actor's exploration (Gaussian noise_eps, random_eps uniform
 actions). Before the first fit the actor acts, as in ddpg_her. The test episodes act with the plans, or
-with the actor alone (`test_policy=actor`: the plans then only collect the data it learns from); a few
-episodes per epoch test the other one too (`side_test`), so every run shows both.
+with the actor alone (`test_policy=actor`: the plans then only collect the data it learns from). Deterministic
+plans may search near the actor (`test_search`: many lightly perturbed actor rollouts, iCEM from a small std)
+while the training plans search widely. A few episodes per epoch test the other one of plans and actor too
+(`side_test`), so every run shows both.
 Shapes: D observation, G goal, A action, H planning horizon, M proposals.
 """
 
