@@ -15,7 +15,6 @@ object moved.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +22,7 @@ import torch
 
 from agents.mpc_value import MPCValueAgent, MPCValueConfig
 from testbed.collect import Collector
-from testbed.config import part, split_overrides
+from testbed.config import build, part, split_overrides, to_dict
 from testbed.errors import UserError
 from testbed.loop import from_run_dir, load_agent, make_agent
 from testbed.runs import load_checkpoint
@@ -45,7 +44,7 @@ def parse_variant(text: str, full: MPCValueConfig) -> tuple[str, MPCValueConfig,
     for key in ("planner_settings", "model_settings"):
         if key in changes:
             changes[key] = {**getattr(full, key), **changes[key]}
-    cfg = dataclasses.replace(full, **{"value_ramp": 0, **changes})
+    cfg = build(MPCValueConfig, {**to_dict(full), "value_ramp": 0, **changes}, f"--variant {name.strip()!r}")
     return name.strip(), cfg, (policy[-1] if policy else "plan") == "plan"
 
 
