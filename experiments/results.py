@@ -52,7 +52,8 @@ class Curve:
 
     def cpu_hours(self, upto: float | None = None) -> float:
         """CPU-hours spent to the evaluation at env steps `upto` (default: the whole run), pretraining included:
-        the process's CPU seconds where the run logged them, else its wall time x the CPUs it kept busy."""
+        the CPU seconds the run logged where they count all its processes, else its wall time x the CPUs it
+        kept busy."""
         i = len(self.steps) - 1 if upto is None else int(np.flatnonzero(self.steps >= upto)[0])
         if self.cpu_s is not None:
             return (float(self.cpu_s[i]) + self.pretrain_cpu_s) / 3600.0
@@ -107,14 +108,24 @@ def _cpus(config: dict[str, Any]) -> int:
     return threads + int(train.get("n_workers", 0))
 
 
+def counts_all_cpu(config: dict[str, Any]) -> bool:
+    """Whether a run's cpu_s is all the CPU it cost: runs since their env workers' CPU was counted say so;
+    older runs only if they kept their envs in-process (n_workers=0) throughout, resumes included."""
+    if config.get("cpu_s_counts_workers"):
+        return True
+    workers = [config.get("train", {}).get("n_workers", 1)]
+    workers += [r["changed"]["n_workers"][1] for r in config.get("resumes", []) if "n_workers" in r["changed"]]
+    return all(int(w) == 0 for w in workers)
+
+
 def _curve(seed: int, rows: list[dict[str, Any]], column: str, config: dict[str, Any], budget: int) -> Curve | None:
     kept = [r for r in rows if isinstance(r.get(column), int | float) and np.isfinite(r[column])]
     if not kept:
         return None
     success = np.array([float(r[column]) for r in kept])
     finished = bool(config.get("finished", int(rows[-1]["env_steps"]) >= budget))  # runs before the flag: steps
-    in_process = int(config.get("train", {}).get("n_workers", 1)) == 0
-    cpu = np.array([float(r["cpu_s"]) for r in kept]) if in_process and all("cpu_s" in r for r in kept) else None
+    cpu = np.array([float(r["cpu_s"]) for r in kept]) if counts_all_cpu(config) and all("cpu_s" in r for r in kept) \
+        else None
     return Curve(seed, np.array([float(r["env_steps"]) for r in kept]), success,
                  np.array([float(r.get("wall_s", 0.0)) for r in kept]), _cpus(config), finished, cpu,
                  machine=machine_label(config))

@@ -150,6 +150,9 @@ def _worker(task: Task, lo: int, hi: int, raw: dict[str, Any], n: int, n_state: 
             group.close()
             conn.send(None)
             return
+        if cmd == "cpu":  # this worker's CPU seconds so far, polling included
+            conn.send(time.process_time())
+            continue
         getattr(group, cmd)(*arg)
         conn.send(None)
 
@@ -269,6 +272,16 @@ class Collector:
         if stream == "train":
             self.env_steps += b * t_max
         return Episodes(obs, ach, des, act, rew, suc, seeds, states)
+
+    def worker_cpu_s(self) -> float:
+        """CPU seconds the worker processes have spent so far (0.0 without workers): with this process's own,
+        the CPU a run costs."""
+        for i, conn in enumerate(self._conns):
+            try:
+                conn.send(("cpu", ()))
+            except (BrokenPipeError, ConnectionResetError):
+                self._receive(i)  # raises the error that names the dead worker
+        return float(sum(self._receive(i) for i in range(len(self._conns))))
 
     def state_dict(self) -> dict[str, Any]:
         return {"env_steps": self.env_steps, "rngs": {k: r.bit_generator.state for k, r in self.rngs.items()}}

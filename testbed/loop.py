@@ -301,9 +301,10 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
         if not resume and (run.run_dir / "config.json").exists():
             raise UserError(f"--out {run.run_dir} already holds a run; choose another folder or --resume it")
         if resume and (run.run_dir / "config.json").exists():  # keep its provenance; record the budget now
-            runs.update_config(run.run_dir, budget=run.config()["budget"], finished=False)
+            runs.update_config(run.run_dir, budget=run.config()["budget"], finished=False,
+                               **_resumed(run, checkpoint))
         else:
-            runs.write_config(run.run_dir, {**run.config(), "finished": False})
+            runs.write_config(run.run_dir, {**run.config(), "finished": False, "cpu_s_counts_workers": True})
         collector = Collector(run.task, run.train_cfg.n_envs, run.train_cfg.n_workers, seed=run.seed,
                               record_states=run.spec.needs_states, grasp_starts=run.train_cfg.grasp_starts)
         try:
@@ -312,6 +313,23 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
             collector.close()
         runs.update_config(run.run_dir, finished=True)  # its budget (or its --until) reached, not killed
         return rows
+
+
+def _resumed(run: Run, checkpoint: dict[str, Any] | None) -> dict[str, Any]:
+    """config.json's `resumes` with this resume added where it trains with other settings than the run had
+    (n_workers, torch_threads, device, ...): each entry is {"env_steps": where, "changed": {field: [was, now]},
+    "git_commit": ...}. Nothing when the settings are the same: config.json keeps the settings it started with."""
+    recorded = runs.read_config(run.run_dir)
+    resumes = list(recorded.get("resumes", []))
+    was = dict(recorded.get("train", {}))
+    for entry in resumes:
+        was.update({k: now for k, (_, now) in entry["changed"].items()})
+    changed = {k: [was.get(k), v] for k, v in run.config()["train"].items() if was.get(k) != v}
+    if not changed:
+        return {}
+    at = int(checkpoint["collector"]["env_steps"]) if checkpoint is not None else 0
+    return {"resumes": [*resumes, {"env_steps": at, "changed": changed,
+                                   "git_commit": runs.provenance()["git_commit"]}]}
 
 
 def _restore(run: Run, agent: Any) -> dict[str, Any] | None:
@@ -356,7 +374,11 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
         if any(run.budget.met(r["test_success_rate"]) for r in rows):  # its first such epoch is already there
             return rows
     board = scalars_writer(run, rows)
-    start, cpu_start = time.perf_counter(), time.process_time()
+    start, cpu_start = time.perf_counter(), time.process_time() + collector.worker_cpu_s()
+
+    def cpu_now() -> float:  # this process's CPU seconds and its env workers', since the run began
+        return cpu_before + time.process_time() + collector.worker_cpu_s() - cpu_start
+
     for stats in agent.learn(collector, run.budget):
         last_tested = int(rows[-1]["env_steps"]) if rows else 0
         last = run.budget.reached(stats.epoch, stats.env_steps)
@@ -364,15 +386,14 @@ def _epochs(run: Run, agent: Any, collector: Collector, checkpoint: dict[str, An
         if tested:
             successes, returns, batches = score_episodes(agent, collector, run.train_cfg.n_test)
             test_success, test_return = float(np.mean(successes)), float(np.mean(returns))
-            wall = wall_before + time.perf_counter() - start
-            cpu = cpu_before + time.process_time() - cpu_start
+            wall, cpu = wall_before + time.perf_counter() - start, cpu_now()
             rows.append({
                 "epoch": stats.epoch, "env_steps": stats.env_steps, "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
                 "test_success_rate": test_success, "test_return": test_return,
                 "train_success_rate": stats.train_success_rate, "train_return": stats.train_return,
                 **stats.losses,
             })
-        wall, cpu = wall_before + time.perf_counter() - start, cpu_before + time.process_time() - cpu_start
+        wall, cpu = wall_before + time.perf_counter() - start, cpu_now()
         save_policy(run.run_dir / "policy.pt", run.config(), agent_state := agent.state_dict())
         runs.save_checkpoint(run.run_dir, {
             "format": 1, "task": run.task.name, "agent_name": run.spec.name, "seed": run.seed,

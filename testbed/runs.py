@@ -1,10 +1,10 @@
 """Run directories: config.json, metrics.csv and checkpoint.pt, all written atomically.
 
 runs/<task>__<agent>__<seed>__<timestamp>/
-  config.json    resolved config, package versions, git commit
+  config.json    resolved config, package versions, git commit; `resumes` lists resumes with other settings
   metrics.csv    one row per test (every epoch, or every eval_every env steps): epoch, env_steps, wall_s,
-                 cpu_s (the process's CPU seconds: robust to a busy machine), test_success_rate, test_return,
-                 train_success_rate, then train_return and the losses
+                 cpu_s (CPU seconds of the process and its env workers: robust to a busy machine),
+                 test_success_rate, test_return, train_success_rate, then train_return and the losses
   checkpoint.pt  everything needed to continue: agent, collector streams, RNGs, metric rows
 """
 

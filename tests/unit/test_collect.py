@@ -109,3 +109,14 @@ def test_the_policy_is_told_where_each_episode_starts():
     steps = np.array(seen)
     assert steps.shape == (2 * task.horizon, 2)
     np.testing.assert_array_equal(steps[:, 0], np.tile(np.arange(task.horizon), 2))
+
+
+def test_worker_cpu_is_counted_and_grows_with_the_workers_steps():
+    task = TASKS["FetchPush"]
+    with Collector(task, n_envs=4, n_workers=1, seed=0) as c, Collector(task, n_envs=4, n_workers=0, seed=0) as alone:
+        before = c.worker_cpu_s()
+        for _ in range(3):
+            c.rollout(_random_policy(0))
+        # the worker stepped half of 3 x 4 x 50 env steps (~1 ms each): well over 0.1 CPU-s
+        assert c.worker_cpu_s() - before > 0.1
+        assert alone.worker_cpu_s() == 0.0
