@@ -4,14 +4,15 @@ from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
-from agents import dapg, memory, mpc, offpolicy, ppo
+from agents import dapg, memory, mpc, offpolicy_config, ppo
 from agents.bc import BCAgent, BCConfig
 from agents.dapg import DAPGAgent, DAPGConfig
 from agents.ddpgfd import DDPGfDAgent, DDPGfDConfig
 from agents.her_bc import HerBCAgent, HerBCConfig
 from agents.mpc import MLPMPCConfig, MPCAgent, MPCConfig, OracleMPCConfig
 from agents.mpc_value import MPCValueAgent, MPCValueConfig
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig
 from agents.pilco import PILCO_SPEC
 from agents.ppo import PPOAgent, PPOConfig
 from agents.rlpd import RLPDAgent, RLPDConfig
@@ -73,7 +74,7 @@ register_agent(AgentSpec("dapg", "rl+demos", "DAPG: BC pretraining, then NPG wit
                          DAPGConfig, lambda task, cfg, seed: DAPGAgent(task, cfg, seed)))
 
 EPOCH_STEPS = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd",
-                                "mpc_value"), offpolicy.epoch_steps),
+                                "mpc_value"), offpolicy_config.epoch_steps),
                "ppo": ppo.epoch_steps, "dapg": dapg.epoch_steps, "bc": lambda task, cfg, n_envs: 0,
                **dict.fromkeys(("mpc_mlp", "mpc_ensemble", "mpc_oracle"), mpc.epoch_steps)}
 """env steps per epoch by agent (pilco's trials are not fixed in size)"""
@@ -81,7 +82,7 @@ for _name, _steps in EPOCH_STEPS.items():
     register_agent(replace(AGENTS[_name], epoch_steps=_steps))
 
 MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd"),
-                          offpolicy.memory_bytes),
+                          offpolicy_config.memory_bytes),
           "mpc_value": memory.mpc_value, "ppo": memory.ppo, "dapg": memory.dapg, "bc": memory.bc,
           "pilco": memory.pilco,
           **dict.fromkeys(("mpc_mlp", "mpc_ensemble", "mpc_oracle"), memory.mpc)}

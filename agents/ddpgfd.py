@@ -13,7 +13,8 @@ from typing import Annotated, Any
 
 import numpy as np
 
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig
 from agents.samples import Sample, TDTerm, Updated
 from demos.replay import concat, demo_replay, load_demos
 from testbed.config import FRACTION, at_least, config_class, one_of

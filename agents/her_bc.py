@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from agents.cloning import cloning_loss
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig
 from agents.samples import Sample
 from demos.replay import concat, demo_replay, load_demos
 from testbed.config import FRACTION, at_least, between, config_class, one_of

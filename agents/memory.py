@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from agents.offpolicy import memory_bytes as offpolicy_bytes
+from agents.offpolicy_config import memory_bytes as offpolicy_bytes
 from agents.pilco import WIRINGS
 from testbed.config import part
 from testbed.tasks import Task

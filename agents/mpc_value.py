@@ -26,7 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig
 from planners.base import plan_together
 from planners.icem import ICEM, ICEMConfig
 from testbed.collect import Collector

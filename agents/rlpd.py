@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig
 from agents.samples import Sample
 from demos.replay import concat, demo_replay, load_demos
 from testbed.config import Range, config_class, one_of

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from agents.guide import ReachGuide, reach_task
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig, memory_bytes
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig, memory_bytes
 from testbed.collect import Collector
 from testbed.errors import UserError
 from testbed.tasks import get_task

@@ -4,7 +4,8 @@ actor's actions, as its critics value them (IBRL, Hu et al. 2023)."""
 import numpy as np
 import torch
 
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig
 from testbed.tasks import TASKS
 
 REACH = TASKS["FetchReach"]

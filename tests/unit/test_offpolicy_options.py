@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig
 from agents.rules import target_min
 from testbed.collect import Collector
 from testbed.errors import UserError

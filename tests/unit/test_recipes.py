@@ -16,7 +16,8 @@ import torch
 
 import agents
 import agents.ddpgfd as fd
-from agents.offpolicy import OffPolicyAgent, OffPolicyConfig
+from agents.offpolicy import OffPolicyAgent
+from agents.offpolicy_config import OffPolicyConfig
 from testbed.config import build
 from testbed.errors import UserError
 from testbed.tasks import TASKS

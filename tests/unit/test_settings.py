@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.offpolicy import OffPolicyConfig
+from agents.offpolicy_config import OffPolicyConfig
 from testbed import settings
 from testbed.errors import UserError
 from testbed.loop import TrainConfig, from_run_dir, resolve
