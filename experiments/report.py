@@ -168,8 +168,9 @@ def protocol(groups: list[Group], preset: Preset) -> list[str]:
               "same env steps with the same number of deterministic test episodes from the task's own resets, "
               "and starts its training episodes from the task's resets unless its name says otherwise. "
               + ("Each run used one torch thread with its envs in its own process. " if alone else "")
-              + "CPU-hours are a run's own CPU time (the process's; wall time x CPUs where it stepped its envs in "
-              "worker processes), so a busy machine does not inflate them."]
+              + "CPU-hours are a run's own CPU time (its process's and its env workers'; wall time x CPUs for runs "
+              "from before workers' CPU was counted that stepped envs in workers), so a busy machine does not "
+              "inflate them."]
     if preset.until is not None:
         lines += ["", f"Each run stops at its first test with success >= {preset.until:g} (`until`): its curve and "
                   "its figures hold that reading to the end of the budget."]

@@ -37,7 +37,7 @@ class Curve:
     cpus: int
     finished: bool
     cpu_s: np.ndarray | None = None
-    """(n,) the process's CPU seconds, where the run logged them and stepped its envs in-process"""
+    """(n,) the run's CPU seconds (its process's and its env workers'), where they count all of it"""
     pretrain_cpu_s: float = 0.0
     """CPU seconds of the run it started from (bc pretraining)"""
     machine: str = "unrecorded"
