@@ -2,7 +2,8 @@
 
 Inputs are the normalised (observation, desired goal); the policy is a tanh MLP trained by MSE
 (`head=mse`) or a tanh-mean Gaussian trained by negative log-likelihood (`head=gaussian`).
-Episodes are split into training and validation sets; training stops when the validation loss has
+Demos collected with action noise are cloned on the expert's own actions (DART), `targets=executed` on the
+actions taken. Episodes are split into training and validation sets; training stops when the validation loss has
 not improved for `patience` epochs, and the best weights are kept. BC uses no env steps to learn;
 the shared loop still tests it after every epoch.
 """
@@ -26,6 +27,7 @@ from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
 
 HEADS = ("mse", "gaussian")
+TARGETS = ("expert", "executed")
 
 
 @config_class
@@ -52,6 +54,9 @@ class BCConfig:
     """fraction of episodes held out for validation"""
     patience: Annotated[int, between(1, 100_000)] = 3
     """epochs without a better validation loss before stopping"""
+    targets: Annotated[str, one_of(*TARGETS)] = "expert"
+    """what is cloned: `expert`, the expert's own actions where the dataset keeps them (demos collected with
+    --noise: DART, Laskey et al. 2017), else the executed ones; `executed`, always the actions taken"""
 
     def __post_init__(self) -> None:
         if not self.demos:
@@ -115,6 +120,7 @@ class BCAgent:
     def _load(self) -> tuple[torch.Tensor, ...]:
         """(x_train, a_train, x_val, a_val) from the dataset; fits the normalisers on the training part."""
         eps = ds.to_episodes(ds.load(self.cfg.demos), self.task)
+        targets = eps.labels if eps.labels is not None and self.cfg.targets == "expert" else eps.actions
         n = eps.actions.shape[0]
         order = np.random.default_rng([self.seed, 13]).permutation(n)  # the same split on resume
         n_val = max(1, int(round(self.cfg.val_frac * n))) if n > 1 else 0
@@ -125,7 +131,7 @@ class BCAgent:
         def flat(idx: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
             obs = eps.obs[idx, :-1].reshape(-1, self.task.obs_dim)
             x = self._x(obs, eps.desired[idx].reshape(-1, self.task.goal_dim))
-            return x, torch.from_numpy(eps.actions[idx].reshape(-1, self.task.act_dim)).to(x.device)
+            return x, torch.from_numpy(targets[idx].reshape(-1, self.task.act_dim)).to(x.device)
 
         return (*flat(train), *flat(val if n_val else train))
 

@@ -1,10 +1,11 @@
 """Pretrain by imitation, then fine-tune with RL: the dip after the switch and the env steps to 0.9.
 
-    python bench/finetune.py [--task FetchPush] [--demos 100] [--steps 50000] [--seed 0]
+    python bench/finetune.py [--task FetchPush] [--demos 100] [--noise 0] [--steps 50000] [--seed 0]
                              [--agents ddpg_her ddpg_her:critic_warmup=10,init_norm=update sac_her rlpd]
                              [--out bench/out/finetune]
 
-1. collects `--demos` scripted demos (once, into the output folder's own Minari path);
+1. collects `--demos` scripted demos (once, into the output folder's own Minari path); with `--noise STD` the
+   executed actions carry that noise and bc clones the expert's own (DART);
 2. trains `bc` on them (its final test success is the start the fine-tuned agents are measured against; a
    Gaussian head for sac_her and rlpd, whose actors are Gaussians; an MSE head for the others);
 3. for every agent (AGENT or AGENT:field=value,...; agents separated by spaces) trains `--init-from` the bc
@@ -38,7 +39,7 @@ def bc_start(out: Path, task: str, dataset: str, seed: int, head: str) -> tuple[
     """The bc run an agent fine-tunes from (trained once per seed and head) and its final test success."""
     from testbed import runs
 
-    bc_dir = out / (f"bc_{task}_s{seed}" + ("_gaussian" if head == "gaussian" else ""))
+    bc_dir = out / (f"bc_{dataset.split('/')[-1]}_s{seed}" + ("_gaussian" if head == "gaussian" else ""))
     if not (bc_dir / "checkpoint.pt").exists():
         testbed("train", "--task", task, "--agent", "bc", "--demos", dataset, "--seed", str(seed),
                 "--epochs", "10", "--out", str(bc_dir), "n_test=20", f"head={head}")
@@ -49,6 +50,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--task", default="FetchPush")
     p.add_argument("--demos", type=int, default=100)
+    p.add_argument("--noise", type=float, default=0.0)
     p.add_argument("--steps", type=int, default=50_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--agents", nargs="+", default=["ddpg_her", "ddpg_her:critic_warmup=10", "sac_her", "rlpd"])
@@ -56,20 +58,22 @@ def main() -> None:
     args = p.parse_args()
     out = args.out.resolve()
     os.environ["MINARI_DATASETS_PATH"] = str(out / "minari")
-    dataset = f"bench/{args.task.lower()}-scripted{args.demos}-v0"
+    noisy = f"-noise{args.noise:g}" if args.noise else ""
+    dataset = f"bench/{args.task.lower()}-scripted{args.demos}{noisy}-v0"
 
     from demos.dataset import local_ids
     from testbed import runs
 
     if dataset not in local_ids():
-        testbed("demos", "collect", "--task", args.task, "--episodes", str(args.demos), "--id", dataset)
+        testbed("demos", "collect", "--task", args.task, "--episodes", str(args.demos), "--id", dataset,
+                "--noise", str(args.noise))
     for spec in args.agents:
         agent, _, extra = spec.partition(":")
         head = "gaussian" if agent in GAUSSIAN else "mse"
         bc_dir, start = bc_start(out, args.task, dataset, args.seed, head)
         print(f"bc ({head} head) on {args.demos} demos: final test success {start:.2f} (the start)", flush=True)
         name = spec.replace(":", "_").replace("=", "").replace(",", "_")
-        run_dir = out / f"{name}_{args.task}_s{args.seed}"
+        run_dir = out / f"{name}_{args.task}{noisy}_s{args.seed}"
         given = [o for o in extra.split(",") if o]
         demos = ["--demos", dataset] if agent in ("rlpd", "her_bc", "ddpgfd") else []
         if not (run_dir / "metrics.csv").exists():

@@ -64,9 +64,11 @@ def collect(
     ds.drop_leftovers()  # of a killed collect, even one killed after its dataset was moved into place
     ds.refuse_existing(dataset_id)
     rng = np.random.default_rng([seed, 3])
+    clean: list[np.ndarray] = []  # the expert's own actions of the rollout under way: with noise, the labels
 
     def act(o: Obs) -> np.ndarray:
-        a = policy(o)
+        a = np.clip(np.asarray(policy(o), np.float32), -1.0, 1.0)
+        clean.append(a)
         return a + noise * rng.standard_normal(a.shape) if noise else a
 
     kept: list[Episodes] = []
@@ -78,7 +80,10 @@ def collect(
         while n_kept < episodes:
             if only_success and tried >= 20 * episodes:
                 raise UserError(f"only {n_kept} successful episodes in {tried}; lower --episodes or --noise")
+            clean.clear()
             ep = c.rollout(act)
+            if noise:  # executed actions carry the noise; bc learns the expert's (DART, Laskey et al. 2017)
+                ep = ep._replace(labels=np.stack(clean, axis=1))
             tried += ep.actions.shape[0]
             keep = ep.success[:, -1] > 0 if only_success else np.ones(ep.actions.shape[0], bool)
             keep &= np.cumsum(keep) <= episodes - n_kept
@@ -157,8 +162,12 @@ def show(dataset_id: str = typer.Argument(..., help="dataset id")) -> None:
     returns = [float(np.sum(e.rewards)) for e in eps]
     success = [float(np.asarray((e.infos or {}).get("is_success", [0.0]))[-1]) for e in eps]
     spec = data.spec.env_spec
+    labelled = bool(eps) and all("expert_action" in (e.infos or {}) for e in eps)
+    noise = data.storage.metadata.get("testbed_noise")
     console.print(f"{dataset_id}: env {spec.id if spec else '?'}, {data.total_episodes} episodes, "
-                  f"{data.total_steps} steps, success {np.mean(success):.2f}, return {np.mean(returns):.2f}")
+                  f"{data.total_steps} steps, success {np.mean(success):.2f}, return {np.mean(returns):.2f}"
+                  + (f", action noise {noise}" if noise else "")
+                  + (", the expert's own actions kept (bc clones them)" if labelled else ""))
 
 
 @app.command()

@@ -3,7 +3,9 @@
 Datasets live in $MINARI_DATASETS_PATH (default ~/.minari/datasets) with ids like
 `fetch-push/scripted-v0`. Observations are kept whole as dicts (observation, achieved_goal,
 desired_goal), so HER can relabel demos; each episode keeps its reset seed, and its infos hold the
-env's is_success and the MuJoCo integration state of every step, so it can be replayed exactly.
+env's is_success and the MuJoCo integration state of every step, so it can be replayed exactly. Demos
+collected with action noise also keep the expert's own noise-free action of every step (infos
+`expert_action`): the stored actions are the executed ones, so replay stays exact, and bc learns the labels.
 Written without minari's DataCollector (which needs jax), from EpisodeBuffers.
 """
 
@@ -113,6 +115,9 @@ def write(dataset_id: str, task: Task, episodes: list[Episodes], expert: str, no
             infos = {"is_success": np.concatenate([[0.0], batch.success[b]])}
             if batch.states is not None:
                 infos["state"] = batch.states[b]
+            if batch.labels is not None:  # like is_success: row 0 for the reset, row t + 1 for action t
+                labels = batch.labels[b].astype(np.float32)
+                infos["expert_action"] = np.concatenate([np.zeros_like(labels[:1]), labels])
             buffers.append(EpisodeBuffer(
                 id=len(buffers), seed=int(batch.seeds[b]),
                 observations={"observation": batch.obs[b].astype(np.float64),
@@ -295,7 +300,7 @@ def to_episodes(dataset: Any, task: Task) -> Episodes:
     eps = read_episodes(dataset)
     check_digests(dataset, eps)
     meta = list(dataset.storage.get_episode_metadata(range(dataset.total_episodes)))
-    obs, ach, des, act, rew, suc, seeds, states = [], [], [], [], [], [], [], []
+    obs, ach, des, act, rew, suc, seeds, states, labels = [], [], [], [], [], [], [], [], []
     for ep in eps:
         o = ep.observations
         if not isinstance(o, dict) or o["observation"].shape[1:] != (task.obs_dim,) or \
@@ -313,13 +318,18 @@ def to_episodes(dataset: Any, task: Task) -> Episodes:
         info = ep.infos or {}
         suc.append(np.asarray(info.get("is_success", np.zeros(task.horizon + 1)))[1:])
         states.append(info.get("state"))
+        labels.append(None if "expert_action" not in info else np.asarray(info["expert_action"])[1:])
         seed = meta[len(seeds)].get("seed")
         seeds.append(-1 if seed is None else int(seed))
     f32 = np.float32
     full = all(s is not None for s in states)  # every episode recorded its MuJoCo states
+    labelled = bool(labels) and all(x is not None for x in labels)
+    if labelled and any(x.shape != (task.horizon, task.act_dim) for x in labels):
+        raise UserError(f"dataset {dataset.spec.dataset_id!r} has expert actions of another shape than its actions")
     return Episodes(np.array(obs, f32), np.array(ach, f32), np.array(des, f32), np.array(act, f32),
                     np.array(rew, f32), np.array(suc, f32), np.array(seeds),
-                    np.array(states, np.float64) if full and states else None)
+                    np.array(states, np.float64) if full and states else None,
+                    np.array(labels, f32) if labelled else None)
 
 
 def verify(dataset: Any, task: Task, tol: float = 1e-6) -> tuple[int, int, list[int]]:

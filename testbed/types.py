@@ -27,7 +27,9 @@ class Episodes(NamedTuple):
     obs (B, T+1, D), achieved (B, T+1, G), desired (B, T, G), actions (B, T, A),
     rewards (B, T), success (B, T) (the env's is_success after each step),
     seeds (B,) the reset seed of each episode, states (B, T+1, S) the MuJoCo integration state
-    (mj_getState) before each step and after the last, when the collector records it, else None.
+    (mj_getState) before each step and after the last, when the collector records it, else None;
+    labels (B, T, A) the expert's own actions where the executed `actions` carried noise (demos collected
+    DART-style), else None.
     """
 
     obs: np.ndarray
@@ -38,6 +40,7 @@ class Episodes(NamedTuple):
     success: np.ndarray
     seeds: np.ndarray
     states: np.ndarray | None = None
+    labels: np.ndarray | None = None
 
     @property
     def n_steps(self) -> int:

@@ -37,6 +37,28 @@ def test_collected_dataset_is_a_real_minari_dataset(store):
     assert episodes.obs.shape == (6, 51, 25) and (episodes.seeds >= 0).all()
 
 
+def test_noisy_demos_keep_the_experts_own_actions_and_bc_clones_them(store):
+    from agents.bc import BCAgent, BCConfig
+    from demos.experts import scripted_expert
+
+    task = get_task("FetchPickAndPlace")
+    eps = ds.to_episodes(minari.load_dataset("fetch-pick-and-place/scripted-v0"), task)
+    assert eps.labels is not None and eps.labels.shape == eps.actions.shape == (6, 50, 4)
+    expert = scripted_expert("FetchPickAndPlace")
+    for b in range(6):  # the labels are what the (stateless) expert does in the states the noisy actions led to
+        clean = np.clip(expert({"observation": eps.obs[b, :-1], "achieved_goal": eps.achieved[b, :-1],
+                                "desired_goal": eps.desired[b]}), -1, 1)
+        np.testing.assert_allclose(eps.labels[b], clean, atol=1e-5)
+    executed_noise = (eps.actions - eps.labels)[np.abs(eps.labels) < 0.9]  # away from the clip at +-1
+    assert 0.03 < executed_noise.std() < 0.07  # --noise 0.05 was executed, not stored in the labels
+    for targets, want in (("expert", eps.labels), ("executed", eps.actions)):
+        agent = BCAgent(task, BCConfig(demos="fetch-pick-and-place/scripted-v0", targets=targets, val_frac=0.5))
+        cloned = np.concatenate([agent.data[1].numpy(), agent.data[3].numpy()])
+        assert sorted(map(tuple, cloned.round(5))) == sorted(map(tuple, want.reshape(-1, 4).round(5)))
+    shown = cli("demos", "show", "fetch-pick-and-place/scripted-v0").stdout
+    assert "action noise 0.05" in shown and "the expert's own actions kept" in shown, shown
+
+
 def test_verify_replays_exactly_and_catches_tampering(store):
     res = cli("demos", "verify", "fetch-pick-and-place/scripted-v0")
     assert res.returncode == 0 and "6/6 episodes replay exactly" in res.stdout, res.stdout + res.stderr
