@@ -58,7 +58,7 @@ def main() -> None:
     args = p.parse_args()
     out = args.out.resolve()
     os.environ["MINARI_DATASETS_PATH"] = str(out / "minari")
-    noisy = f"-noise{args.noise:g}" if args.noise else ""
+    noisy = f"-noise{args.noise:g}".replace(".", "p") if args.noise else ""  # ids take no dots
     dataset = f"bench/{args.task.lower()}-scripted{args.demos}{noisy}-v0"
 
     from demos.dataset import local_ids
