@@ -90,11 +90,12 @@ MEMORY = {**dict.fromkeys(("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", 
 for _name, _memory in MEMORY.items():
     register_agent(replace(AGENTS[_name], memory=_memory))
 
-RULE_OF = {**PLAIN_RULES, "her_bc": HerBCAgent.rule_name, "ddpgfd": DDPGfDAgent.rule_name, "rlpd": RLPDAgent.rule_name}
-"""the learning rule of each off-policy agent (mpc_value's is its `rule` setting)"""
+RULE_OF = {**PLAIN_RULES, "ddpgfd": DDPGfDAgent.rule_name, "rlpd": RLPDAgent.rule_name}
+"""the learning rule of each off-policy agent (her_bc's and mpc_value's is their `rule` setting)"""
 for _name, _rule in RULE_OF.items():
     register_agent(replace(AGENTS[_name], check=partial(check_reads, _rule)))
-register_agent(replace(AGENTS["mpc_value"], check=lambda cfg: check_reads(cfg.rule, cfg)))
+for _name in ("her_bc", "mpc_value"):
+    register_agent(replace(AGENTS[_name], check=lambda cfg: check_reads(cfg.rule, cfg)))
 
 MOVABLE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd", "ppo", "bc", "dapg",
            "mpc_mlp", "mpc_ensemble", "mpc_value")

@@ -32,6 +32,9 @@ from testbed.types import Starts
 class HerBCConfig(OffPolicyConfig):
     """DDPG+HER settings plus the demonstration terms."""
 
+    rule: Annotated[str, one_of("ddpg", "td3")] = "ddpg"
+    """the learner under the demo terms: ddpg (Nair et al.) or td3 (twin critics, or an ensemble with
+    n_critics and min_over, REDQ-style)"""
     demos: str = ""
     """Minari dataset id of the demonstrations (required), e.g. fetch-pick-and-place/scripted-v0"""
     demo_batch_size: Annotated[int, between(1, 1_000_000)] = 128
@@ -39,7 +42,7 @@ class HerBCConfig(OffPolicyConfig):
     bc_weight: Annotated[float, at_least(0)] = 1.0
     """weight of the BC loss (squared action error summed over action dims, mean over the demo batch)"""
     rl_weight: Annotated[float, at_least(0)] = 0.001
-    """weight of the DDPG actor loss (-Q + action_l2 term); Nair et al. keep it 1000x below the BC term,
+    """weight of the learner's actor loss (-Q + action_l2 term); Nair et al. keep it 1000x below the BC term,
     so the actor clones the demos where the Q-filter passes and moves by the critic elsewhere"""
     q_filter: bool = True
     """clone a demo action only where Q(s, a_demo) > Q(s, pi(s))"""
@@ -59,13 +62,10 @@ class HerBCConfig(OffPolicyConfig):
 
 
 class HerBCAgent(OffPolicyAgent):
-    """DDPG + HER + BC loss with Q-filter on a demo batch."""
-
-    rule_name = "ddpg"
-    """its learning rule (agents/rules.py)"""
+    """DDPG (or TD3) + HER + BC loss with Q-filter on a demo batch."""
 
     def __init__(self, task: Task, cfg: HerBCConfig, seed: int = 0) -> None:
-        super().__init__(task, cfg, self.rule_name, seed)
+        super().__init__(task, cfg, cfg.rule, seed)
         episodes = load_demos(task, cfg.demos)  # fails here, before any training, on a bad dataset
         if cfg.demo_resets and episodes.states is None:
             raise UserError(f"demo_resets needs demos with recorded MuJoCo states; {cfg.demos!r} has none "
@@ -94,7 +94,7 @@ class HerBCAgent(OffPolicyAgent):
 
     def actor_terms(self, x: torch.Tensor, a: torch.Tensor,
                     loss: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """rl_weight x the DDPG actor loss + bc_weight x the squared error to the demo actions (the batch's
+        """rl_weight x the learner's actor loss + bc_weight x the squared error to the demo actions (the batch's
         last demo_batch_size rows), kept only where the critic rates the demo action above the actor's
         (the Q-filter)."""
         cfg, n = self.cfg, self.cfg.batch_size

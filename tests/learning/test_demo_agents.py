@@ -93,3 +93,18 @@ def test_her_bc_resets_training_episodes_to_demo_states(pnp_demos):
         assert np.abs(demo_obs - first).max(1).min() < 1e-3
         assert np.abs(agent.demos.desired.reshape(-1, run.task.goal_dim) - goal).max(1).min() < 1e-6
     assert np.abs(demo_obs - test.obs[0, 0]).max(1).min() > 1e-3  # test episodes reset plainly
+
+
+def test_her_bc_takes_td3_with_a_critic_ensemble_under_its_demo_terms(pnp_demos):
+    from testbed.errors import UserError
+
+    ddpg = resolve("FetchPickAndPlace", "her_bc", 0, [f"demos={DEMOS}", "n_critics=5"], Budget(epochs=1), pnp_demos)
+    with pytest.raises(UserError, match="td3_her and sac_her"):  # DDPG, her_bc's default learner, has one critic
+        make_agent(ddpg)
+    run = resolve("FetchPickAndPlace", "her_bc", 0, [f"demos={DEMOS}", "rule=td3", "n_critics=5", "min_over=2",
+                                                     "n_cycles=1", "n_batches=4"], Budget(epochs=1),
+                  pnp_demos / "her_bc_td3")
+    agent = make_agent(run)
+    assert type(agent.rule).__name__ == "TD3" and len(agent.nets.critic.qs) == 5
+    rows = train(run)
+    assert rows[0]["bc_loss"] > 0 and 0 <= rows[0]["q_filter_pass"] <= 1
