@@ -47,7 +47,7 @@ class OffPolicyAgent:
         if cfg.her_moved and not (task.family == "fetch" or task.pose_goal and not task.ignore_position):
             raise UserError(f"her_moved: {task.name}'s success does not ask where the object is; it serves the "
                             "Fetch object tasks and the Hand tasks whose goal holds a position")
-        self.her = HerConfig(cfg.her, cfg.her_k, cfg.her_moved, task.distance_threshold)
+        self.her = HerConfig(cfg.her, cfg.her_k, cfg.her_moved, task.distance_threshold, cfg.her_next)
         self.gamma = cfg.gamma or 1.0 - 1.0 / task.horizon
         self.n_cycles = cycles(task, cfg)
         lo, hi = task.reward_range

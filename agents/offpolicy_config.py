@@ -27,6 +27,9 @@ class OffPolicyConfig:
     position) has moved beyond the task's success threshold from where it was at the row's step, where the
     episode has one (the others: any later step, most of them with the object where it was, a goal already
     met). Fetch object tasks and the Hand tasks whose goal holds a position"""
+    her_next: Annotated[float, FRACTION] = 0.0
+    """future relabels: the share that take the next step's achieved goal, so the row's own transition reaches
+    its goal and earns the success reward (Next-Future, Ozgur et al. 2025); a row both pick takes the next step"""
     n_cycles: Annotated[int, at_least(0, 100_000)] = 0
     """cycles per epoch; 0 = baselines' choice (10 on FetchReach, 50 elsewhere)"""
     n_batches: Annotated[int, between(1, 100_000)] = 40

@@ -50,6 +50,8 @@ class HerConfig:
     and rows of episodes in which it never moved so far, take a uniform later step"""
     away: float = 0.0
     """the distance in metres that counts as moved (the task's success threshold)"""
+    next: float = 0.0
+    """future: the share of relabels that take the next step (t + 1), after `moved` picked its share"""
 
     def __post_init__(self) -> None:
         if self.strategy not in HER_STRATEGIES:
@@ -60,6 +62,10 @@ class HerConfig:
             raise UserError(f"HER moved must be in [0, 1], got {self.moved}")
         if self.moved and self.strategy != "future":
             raise UserError(f"her_moved picks among later steps: it needs her=future, not {self.strategy!r}")
+        if not 0 <= self.next <= 1:
+            raise UserError(f"HER next must be in [0, 1], got {self.next}")
+        if self.next and self.strategy != "future":
+            raise UserError(f"her_next picks among later steps: it needs her=future, not {self.strategy!r}")
         if self.moved and self.away <= 0:
             raise UserError(f"her_moved needs a distance that counts as moved (> 0), got {self.away}")
 
@@ -151,6 +157,8 @@ class EpisodeReplay:
                 goal_t = t + 1 + (rng.random(n) * (t_max - t)).astype(np.int64)
                 if her.moved:
                     self._moved_steps(ep, t, goal_t, relabel & (rng.random(n) < her.moved), her.away, rng)
+                if her.next:
+                    goal_t = np.where(rng.random(n) < her.next, t + 1, goal_t)
             elif her.strategy == "final":
                 goal_t = np.full(n, t_max)
             else:  # episode

@@ -119,3 +119,24 @@ def test_moved_relabels_take_later_steps_where_the_object_has_left_its_place():
     assert (np.rint(plain.goal[plain.obs[:, 0] < 30, 1] / 1e-4) < 30).mean() > 0.2
     with pytest.raises(UserError, match="needs her=future"):
         HerConfig("final", moved=0.5)
+
+
+def test_next_relabels_take_the_next_step_so_the_transition_itself_earns_the_reward():
+    """her_next=p: that share of future relabels take the goal achieved at t + 1; those rows earn the success
+    reward (the step's own next achieved goal is the goal), the other relabels stay uniform later steps."""
+    task = TASKS["FetchPush"]
+    rng = np.random.default_rng(4)
+    replay = EpisodeReplay(1000, task.horizon, task.obs_dim, task.goal_dim, task.act_dim)
+    ep = _episodes(task, 2, rng)
+    for e in range(2):
+        ep.obs[e, :, 0] = np.arange(task.horizon + 1)
+        ep.achieved[e, :, 1] = np.arange(task.horizon + 1)  # a step apart: 1 m, far beyond the threshold
+    replay.add(ep)
+    b = replay.sample(6000, HerConfig("future", 1e9, next=0.5), task.reward, rng)
+    t, goal_t = b.obs[:, 0], np.rint(b.goal[:, 1])
+    nxt = goal_t == t + 1
+    assert (goal_t > t).all() and (b.reward[nxt] == 0).all() and (b.reward[~nxt] == -1).all()
+    early = t < 25  # there, a plain future relabel takes t + 1 with probability 1 / (50 - t) <= 1/25
+    assert 0.45 < nxt[early].mean() < 0.6 and b.hindsight.all()
+    with pytest.raises(UserError, match="needs her=future"):
+        HerConfig("episode", next=0.5)
