@@ -51,7 +51,7 @@ for _spec in [
               lambda task, cfg, seed: PPOAgent(task, cfg, seed)),
     AgentSpec("bc", "imitation", "goal-conditioned behaviour cloning from a Minari dataset (--demos ID)", BCConfig,
               lambda task, cfg, seed: BCAgent(task, cfg, seed)),
-    AgentSpec("her_bc", "rl+demos", "DDPG + HER + BC loss with Q-filter on demos (Nair et al.; --demos ID)",
+    AgentSpec("her_bc", "rl+demos", "DDPG (or TD3) + HER + BC loss with Q-filter on demos (Nair et al.; --demos ID)",
               HerBCConfig, lambda task, cfg, seed: HerBCAgent(task, cfg, seed), needs_states=True),
     AgentSpec("ddpgfd", "rl+demos", "DDPGfD: prioritised replay keeping demos, n-step loss, L2, demo pretraining",
               DDPGfDConfig, lambda task, cfg, seed: DDPGfDAgent(task, cfg, seed)),

@@ -22,6 +22,7 @@ from agents.nets import ACTIVATIONS, mlp
 from demos import dataset as ds
 from testbed.collect import Collector
 from testbed.config import LAYERS, STEP_SIZE, UNITS, Range, between, config_class, one_of
+from testbed.errors import UserError
 from testbed.normalizer import Normalizer
 from testbed.tasks import Task
 from testbed.types import Budget, EpochStats, Obs
@@ -120,6 +121,9 @@ class BCAgent:
     def _load(self) -> tuple[torch.Tensor, ...]:
         """(x_train, a_train, x_val, a_val) from the dataset; fits the normalisers on the training part."""
         eps = ds.to_episodes(ds.load(self.cfg.demos), self.task)
+        if self.cfg.targets == "executed" and eps.labels is None:
+            raise UserError(f"targets=executed: {self.cfg.demos!r} keeps no expert actions besides the executed "
+                            "ones (collected without --noise), so there is nothing to choose; drop it")
         targets = eps.labels if eps.labels is not None and self.cfg.targets == "expert" else eps.actions
         n = eps.actions.shape[0]
         order = np.random.default_rng([self.seed, 13]).permutation(n)  # the same split on resume

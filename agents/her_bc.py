@@ -1,4 +1,5 @@
-"""DDPG + HER with demonstrations, as Nair et al. (2018) "Overcoming exploration with demonstrations".
+"""DDPG + HER with demonstrations, as Nair et al. (2018) "Overcoming exploration with demonstrations"
+(or TD3 under the same demo terms: `rule=td3`).
 
 Every update draws a batch from the agent's replay and a second batch from a replay that holds the
 demos; the critic learns on both. The actor loss adds a behaviour-cloning term on the demo batch,
@@ -34,7 +35,8 @@ class HerBCConfig(OffPolicyConfig):
 
     rule: Annotated[str, one_of("ddpg", "td3")] = "ddpg"
     """the learner under the demo terms: ddpg (Nair et al.) or td3 (twin critics, or an ensemble with
-    n_critics and min_over, REDQ-style)"""
+    n_critics and min_over, REDQ-style; the BC term acts on TD3's delayed actor updates, every policy_delay
+    updates)"""
     demos: str = ""
     """Minari dataset id of the demonstrations (required), e.g. fetch-pick-and-place/scripted-v0"""
     demo_batch_size: Annotated[int, between(1, 1_000_000)] = 128

@@ -29,7 +29,9 @@ class OffPolicyConfig:
     met). Fetch object tasks and the Hand tasks whose goal holds a position"""
     her_next: Annotated[float, FRACTION] = 0.0
     """future relabels: the share that take the next step's achieved goal, so the row's own transition reaches
-    its goal and earns the success reward (Next-Future, Ozgur et al. 2025); a row both pick takes the next step"""
+    its goal and earns the success reward (Next-Future, Ozgur et al. 2025); a row both pick takes the next step.
+    Both act on the agent's own replay (and ddpgfd's demos, which share it), not on her_bc's or rlpd's demo
+    batches (demo_her)"""
     n_cycles: Annotated[int, at_least(0, 100_000)] = 0
     """cycles per epoch; 0 = baselines' choice (10 on FetchReach, 50 elsewhere)"""
     n_batches: Annotated[int, between(1, 100_000)] = 40

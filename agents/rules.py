@@ -288,6 +288,9 @@ def check_reads(name: str, cfg: Any) -> None:
     if cfg.her_next and not (relabels and cfg.her == "future"):
         raise UserError(f"her_next={cfg.her_next}: it picks among future relabels; it needs her=future and "
                         f"her_k > 0 (here her={cfg.her}, her_k={cfg.her_k})")
+    if cfg.her_next == 1 and cfg.her_moved:
+        raise UserError(f"her_moved={cfg.her_moved} with her_next=1: every future relabel takes the next step, so "
+                        "her_moved picks nothing; lower her_next or drop her_moved")
     if cfg.self_imitation and not relabels:
         raise UserError(f"self_imitation={cfg.self_imitation}: it clones HER-relabelled rows, and her={cfg.her} "
                         f"her_k={cfg.her_k} relabels none; use ddpg_her, td3_her or sac_her")

@@ -55,7 +55,9 @@ def main() -> None:
             testbed("demos", "collect", "--task", args.task, "--id", dataset, *collect)
         own = float(to_episodes(load(dataset), task).success[:, -1].mean())
         for seed in (int(s) for s in args.seeds.split(",")):
-            for agent, budget in (("bc", ["--epochs", "10"]),
+            # the noisy dataset keeps the expert's own actions too; this bench measures cloning the noisy ones
+            executed = ["targets=executed"] if "noise" in dataset else []
+            for agent, budget in (("bc", ["--epochs", "10", *executed]),
                                   ("her_bc", ["--steps", str(args.steps), "settings=reference", "n_cycles=10"])):
                 run_dir = out / f"{agent}_{dataset.split('/')[1]}_s{seed}"
                 if not (run_dir / "metrics.csv").exists():

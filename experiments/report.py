@@ -13,7 +13,7 @@ from typing import Any
 from experiments import figures, stats
 from experiments.grid import demo_expert
 from experiments.presets import Preset
-from experiments.results import THRESHOLD, Group, changed_fields, final_matrix, fmt_interval, load
+from experiments.results import THRESHOLD, Group, changed_fields, final_matrix, fmt_interval, load, segments
 from experiments.thesis import thesis_section
 from testbed.tasks import TASKS
 
@@ -162,7 +162,7 @@ def protocol(groups: list[Group], preset: Preset) -> list[str]:
         every = ", ".join(f"{e:,}" if e else "every epoch" for e in sorted(recorded, key=lambda e: e or 0)) or "-"
         lines.append(f"| {task} | {t.env_id} | {t.reward_type} | {preset.task_steps(task):,} | {every} | "
                      f"{preset.n_test} |")
-    trains = [g.config.get("train", {}) for g in groups if g.config]
+    trains = [t for g in groups if g.config for t in segments(g.config)]
     alone = trains and all(t.get("torch_threads") == 1 and t.get("n_workers") == 0 for t in trains)
     lines += ["", f"Seeds {list(preset.seeds)}. Every row of a task trains the same env steps, is tested at the "
               "same env steps with the same number of deterministic test episodes from the task's own resets, "

@@ -101,11 +101,21 @@ class Group:
         return float(np.mean([c.cpu_hours() for c in self.done])) if self.done else None
 
 
+def segments(config: dict[str, Any]) -> list[dict[str, Any]]:
+    """The run settings a run trained with, one table per stretch: as it started, then after each resume
+    that changed them (config.json's `resumes`)."""
+    now = dict(config.get("train", {}))
+    out = [dict(now)]
+    for entry in config.get("resumes", []):
+        now.update({k: v for k, (_, v) in entry["changed"].items()})
+        out.append(dict(now))
+    return out
+
+
 def _cpus(config: dict[str, Any]) -> int:
-    """CPUs a run kept busy: its torch threads (0: every core, counted as 2 here) and its env workers."""
-    train = config.get("train", {})
-    threads = int(train.get("torch_threads", 1)) or 2
-    return threads + int(train.get("n_workers", 0))
+    """CPUs a run kept busy, at most over its stretches: torch threads (0: every core, counted as 2 here) and
+    env workers."""
+    return max((int(t.get("torch_threads", 1)) or 2) + int(t.get("n_workers", 0)) for t in segments(config))
 
 
 def counts_all_cpu(config: dict[str, Any]) -> bool:
@@ -113,9 +123,7 @@ def counts_all_cpu(config: dict[str, Any]) -> bool:
     older runs only if they kept their envs in-process (n_workers=0) throughout, resumes included."""
     if config.get("cpu_s_counts_workers"):
         return True
-    workers = [config.get("train", {}).get("n_workers", 1)]
-    workers += [r["changed"]["n_workers"][1] for r in config.get("resumes", []) if "n_workers" in r["changed"]]
-    return all(int(w) == 0 for w in workers)
+    return all(int(t.get("n_workers", 1)) == 0 for t in segments(config))
 
 
 def _curve(seed: int, rows: list[dict[str, Any]], column: str, config: dict[str, Any], budget: int) -> Curve | None:

@@ -324,7 +324,8 @@ def _resumed(run: Run, checkpoint: dict[str, Any] | None) -> dict[str, Any]:
     was = dict(recorded.get("train", {}))
     for entry in resumes:
         was.update({k: now for k, (_, now) in entry["changed"].items()})
-    changed = {k: [was.get(k), v] for k, v in run.config()["train"].items() if was.get(k) != v}
+    # settings added to the testbed after the run began are not changes: compare what it recorded
+    changed = {k: [was[k], v] for k, v in run.config()["train"].items() if k in was and was[k] != v}
     if not changed:
         return {}
     at = int(checkpoint["collector"]["env_steps"]) if checkpoint is not None else 0

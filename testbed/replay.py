@@ -51,7 +51,8 @@ class HerConfig:
     away: float = 0.0
     """the distance in metres that counts as moved (the task's success threshold)"""
     next: float = 0.0
-    """future: the share of relabels that take the next step (t + 1), after `moved` picked its share"""
+    """future: the share of relabels that take the next step (t + 1); drawn over all of them, so a row that
+    `moved` picked may take the next step instead"""
 
     def __post_init__(self) -> None:
         if self.strategy not in HER_STRATEGIES:

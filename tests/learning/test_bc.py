@@ -20,6 +20,11 @@ def test_bc_on_scripted_reach_demos(tmp_path, monkeypatch, head):
         rows = list(csv.DictReader(f))
     assert max(float(r["test_success_rate"]) for r in rows) >= 0.9
     assert float(rows[-1]["val_loss"]) < float(rows[0]["bc_loss"])  # it learned: held-out loss below the first epoch
+    if head == "mse":  # demos collected without noise keep no other actions: targets=executed would change nothing
+        res = cli("train", "--task", "FetchReach", "--agent", "bc", "--demos", "fetch-reach/scripted-v0",
+                  "--epochs", "1", "--out", str(tmp_path / "executed"), "targets=executed")
+        assert res.returncode == 2 and "nothing to choose" in res.stderr and "Traceback" not in res.stderr, res.stderr
+        assert not (tmp_path / "executed").exists()
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -65,6 +65,8 @@ def test_a_dead_worker_is_an_error_not_a_hang():
 
         with pytest.raises(WorkerDied, match=r"worker 0 died \(killed by signal 9\); .* run the command again"):
             c.rollout(lambda o: np.zeros((2, 4), np.float32))
+        with pytest.raises(WorkerDied, match="worker 0 died"):  # asked for its CPU time: the same line
+            c.worker_cpu_s()
     finally:
         c.close()
 

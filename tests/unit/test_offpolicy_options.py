@@ -340,6 +340,7 @@ def test_relabelling_settings_that_would_change_nothing_are_refused():
     for cfg, message in [(OffPolicyConfig(her="none", self_imitation=1.0), "relabels none"),
                          (OffPolicyConfig(her="final", her_moved=0.5), "needs her=future"),
                          (OffPolicyConfig(her_k=0, her_next=0.5), "needs her=future"),
+                         (OffPolicyConfig(her_next=1.0, her_moved=0.5), "her_moved picks nothing"),
                          (OffPolicyConfig(self_imitation_filter=False), "which is off")]:
         with pytest.raises(UserError, match=message):
             check_reads("ddpg", cfg)

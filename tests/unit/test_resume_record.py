@@ -23,9 +23,19 @@ def test_a_resume_with_other_workers_is_recorded_once_and_the_cpu_counts_every_p
     assert config["train"]["n_workers"] == 1  # what it started with
     assert [(r["env_steps"], r["changed"]) for r in config["resumes"]] == [(200, {"n_workers": [1, 0]})]
     assert [int(r["epoch"]) for r in runs.read_metrics(tmp_path / "run")] == [1, 2, 3, 4]
+    # a run setting the testbed gained after the run began is not a change of the run's settings
+    config = runs.read_config(tmp_path / "run")
+    del config["train"]["video_every"]
+    runs.update_config(tmp_path / "run", train=config["train"])
+    train(_run(tmp_path, 0, 5), resume=True)
+    assert len(runs.read_config(tmp_path / "run")["resumes"]) == 1
 
 
 def test_older_runs_count_their_cpu_only_if_in_process_throughout():
+    from experiments.results import _cpus
+
+    assert _cpus({"train": {"n_workers": 0, "torch_threads": 1},
+                  "resumes": [{"changed": {"n_workers": [0, 2]}}]}) == 3  # the stretch with workers
     started = {"train": {"n_workers": 1}}
     assert not counts_all_cpu(started)
     assert not counts_all_cpu({**started, "resumes": [{"changed": {"n_workers": [1, 0]}}]})
