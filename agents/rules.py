@@ -282,12 +282,10 @@ def check_reads(name: str, cfg: Any) -> None:
             readers = ", ".join(n for n, r in RULES.items() if field in r.reads)
             raise UserError(f"{field}={getattr(cfg, field)}: {name} does not read it (only {readers}); drop it")
     relabels = cfg.her != "none" and cfg.her_k > 0
-    if cfg.her_moved and not (relabels and cfg.her == "future"):
-        raise UserError(f"her_moved={cfg.her_moved}: it picks among future relabels; it needs her=future and "
-                        f"her_k > 0 (here her={cfg.her}, her_k={cfg.her_k})")
-    if cfg.her_next and not (relabels and cfg.her == "future"):
-        raise UserError(f"her_next={cfg.her_next}: it picks among future relabels; it needs her=future and "
-                        f"her_k > 0 (here her={cfg.her}, her_k={cfg.her_k})")
+    for field in ("her_moved", "her_next"):
+        if getattr(cfg, field) and not (relabels and cfg.her == "future"):
+            raise UserError(f"{field}={getattr(cfg, field)}: it picks among future relabels; it needs her=future "
+                            f"and her_k > 0 (here her={cfg.her}, her_k={cfg.her_k})")
     if cfg.her_next == 1 and cfg.her_moved:
         raise UserError(f"her_moved={cfg.her_moved} with her_next=1: every future relabel takes the next step, so "
                         "her_moved picks nothing; lower her_next or drop her_moved")

@@ -13,8 +13,9 @@ from typing import Any
 from experiments import figures, stats
 from experiments.grid import demo_expert
 from experiments.presets import Preset
-from experiments.results import THRESHOLD, Group, changed_fields, final_matrix, fmt_interval, load, segments
+from experiments.results import THRESHOLD, Group, changed_fields, final_matrix, fmt_interval, load
 from experiments.thesis import thesis_section
+from testbed.runs import segments
 from testbed.tasks import TASKS
 
 

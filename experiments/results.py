@@ -20,7 +20,7 @@ from experiments import stats
 from experiments.grid import cell_dir, cells, pretrain_dir
 from experiments.presets import Preset
 from experiments.rows import Row, View, parse_row, views
-from testbed.runs import read_config, read_metrics
+from testbed.runs import read_config, read_metrics, segments
 
 THRESHOLD = 0.9
 """the level whose env steps the tables give"""
@@ -99,17 +99,6 @@ class Group:
     def cpu_hours(self) -> float | None:
         """Mean CPU-hours of a finished run."""
         return float(np.mean([c.cpu_hours() for c in self.done])) if self.done else None
-
-
-def segments(config: dict[str, Any]) -> list[dict[str, Any]]:
-    """The run settings a run trained with, one table per stretch: as it started, then after each resume
-    that changed them (config.json's `resumes`)."""
-    now = dict(config.get("train", {}))
-    out = [dict(now)]
-    for entry in config.get("resumes", []):
-        now.update({k: v for k, (_, v) in entry["changed"].items()})
-        out.append(dict(now))
-    return out
 
 
 def _cpus(config: dict[str, Any]) -> int:

@@ -208,12 +208,16 @@ class Collector:
             raise WorkerDied(f"collector worker {i} died ({how}); what it was collecting is lost: run the "
                              "command again to go on") from None
 
-    def _call(self, cmd: str, *arg: Any) -> None:
+    def _send(self, cmd: str, *arg: Any) -> None:
+        """Send cmd to every worker; a WorkerDied naming the one that is gone."""
         for i, conn in enumerate(self._conns):
             try:
                 conn.send((cmd, arg))
             except (BrokenPipeError, ConnectionResetError):
                 self._receive(i)  # raises the error that names the dead worker
+
+    def _call(self, cmd: str, *arg: Any) -> None:
+        self._send(cmd, *arg)
         getattr(self._local, cmd)(*arg)
         for i in range(len(self._conns)):
             self._receive(i)
@@ -276,11 +280,7 @@ class Collector:
     def worker_cpu_s(self) -> float:
         """CPU seconds the worker processes have spent so far (0.0 without workers): with this process's own,
         the CPU a run costs."""
-        for i, conn in enumerate(self._conns):
-            try:
-                conn.send(("cpu", ()))
-            except (BrokenPipeError, ConnectionResetError):
-                self._receive(i)  # raises the error that names the dead worker
+        self._send("cpu")
         return float(sum(self._receive(i) for i in range(len(self._conns))))
 
     def state_dict(self) -> dict[str, Any]:

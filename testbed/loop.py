@@ -321,9 +321,7 @@ def _resumed(run: Run, checkpoint: dict[str, Any] | None) -> dict[str, Any]:
     "git_commit": ...}. Nothing when the settings are the same: config.json keeps the settings it started with."""
     recorded = runs.read_config(run.run_dir)
     resumes = list(recorded.get("resumes", []))
-    was = dict(recorded.get("train", {}))
-    for entry in resumes:
-        was.update({k: now for k, (_, now) in entry["changed"].items()})
+    was = runs.segments(recorded)[-1]
     # settings added to the testbed after the run began are not changes: compare what it recorded
     changed = {k: [was[k], v] for k, v in run.config()["train"].items() if k in was and was[k] != v}
     if not changed:

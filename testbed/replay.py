@@ -59,14 +59,12 @@ class HerConfig:
             raise UserError(f"unknown HER strategy {self.strategy!r}; valid: {', '.join(HER_STRATEGIES)}")
         if self.k < 0:
             raise UserError(f"HER k must be >= 0, got {self.k}")
-        if not 0 <= self.moved <= 1:
-            raise UserError(f"HER moved must be in [0, 1], got {self.moved}")
-        if self.moved and self.strategy != "future":
-            raise UserError(f"her_moved picks among later steps: it needs her=future, not {self.strategy!r}")
-        if not 0 <= self.next <= 1:
-            raise UserError(f"HER next must be in [0, 1], got {self.next}")
-        if self.next and self.strategy != "future":
-            raise UserError(f"her_next picks among later steps: it needs her=future, not {self.strategy!r}")
+        for name in ("moved", "next"):
+            share = getattr(self, name)
+            if not 0 <= share <= 1:
+                raise UserError(f"HER {name} must be in [0, 1], got {share}")
+            if share and self.strategy != "future":
+                raise UserError(f"her_{name} picks among later steps: it needs her=future, not {self.strategy!r}")
         if self.moved and self.away <= 0:
             raise UserError(f"her_moved needs a distance that counts as moved (> 0), got {self.away}")
 

@@ -170,6 +170,17 @@ def update_config(run_dir: Path, **fields: Any) -> None:
     _atomic_write(run_dir / "config.json", json.dumps({**read_config(run_dir), **fields}, indent=2).encode())
 
 
+def segments(config: dict[str, Any]) -> list[dict[str, Any]]:
+    """The run settings a run trained with, one table per stretch: as it started, then after each resume
+    that changed them (config.json's `resumes`)."""
+    now = dict(config.get("train", {}))
+    out = [dict(now)]
+    for entry in config.get("resumes", []):
+        now.update({k: v for k, (_, v) in entry["changed"].items()})
+        out.append(dict(now))
+    return out
+
+
 def read_config(run_dir: Path) -> dict[str, Any]:
     path = run_dir / "config.json"
     if not path.exists():
