@@ -95,7 +95,7 @@ RULE_OF = {**PLAIN_RULES, "ddpgfd": DDPGfDAgent.rule_name, "rlpd": RLPDAgent.rul
 for _name, _rule in RULE_OF.items():
     register_agent(replace(AGENTS[_name], check=partial(check_reads, _rule)))
 for _name in ("her_bc", "mpc_value"):
-    register_agent(replace(AGENTS[_name], check=lambda cfg: check_reads(cfg.rule, cfg)))
+    register_agent(replace(AGENTS[_name], check=lambda cfg, task: check_reads(cfg.rule, cfg, task)))
 
 MOVABLE = ("ddpg", "ddpg_her", "td3_her", "sac_her", "tqc_her", "her_bc", "ddpgfd", "rlpd", "ppo", "bc", "dapg",
            "mpc_mlp", "mpc_ensemble", "mpc_value")

@@ -25,7 +25,7 @@ from agents.guide import ReachGuide
 from agents.nets import INITS, one_thread
 from agents.noise import Exploration
 from agents.offpolicy_config import OffPolicyConfig, cycles, reach_config
-from agents.rules import RULES, Nets, target_min, values
+from agents.rules import RULES, Nets, check_moved, target_min, values
 from agents.samples import Sample, Updated
 from testbed.collect import Collector
 from testbed.errors import UserError
@@ -44,9 +44,7 @@ class OffPolicyAgent:
     def __init__(self, task: Task, cfg: OffPolicyConfig, rule: str, seed: int = 0) -> None:
         self.task, self.cfg = task, cfg
         self.rule = RULES[rule]()
-        if cfg.her_moved and not (task.family == "fetch" or task.pose_goal and not task.ignore_position):
-            raise UserError(f"her_moved: {task.name}'s success does not ask where the object is; it serves the "
-                            "Fetch object tasks and the Hand tasks whose goal holds a position")
+        check_moved(cfg, task)  # the runner's check sees it first; this one serves direct API use
         self.her = HerConfig(cfg.her, cfg.her_k, cfg.her_moved, task.distance_threshold, cfg.her_next)
         self.gamma = cfg.gamma or 1.0 - 1.0 / task.horizon
         self.n_cycles = cycles(task, cfg)

@@ -267,15 +267,23 @@ class TQC(SAC):
         return (alpha * logp - nets.critic(x, a).mean(0)).mean(), logp.detach()
 
 
+def check_moved(cfg: Any, task: Any) -> None:
+    """UserError for her_moved on a task whose success ignores where the object is (a Hand rotation task,
+    FetchReach has no object but its goal is the gripper's position, so it passes)."""
+    if cfg.her_moved and not (task.family == "fetch" or task.pose_goal and not task.ignore_position):
+        raise UserError(f"her_moved: {task.name}'s success does not ask where the object is; it serves the "
+                        "Fetch object tasks and the Hand tasks whose goal holds a position")
+
+
 RULES: dict[str, type] = {"ddpg": DDPG, "td3": TD3, "sac": SAC, "tqc": TQC}
 RULE_FIELDS = frozenset().union(*(r.reads for r in RULES.values()))
 """settings that only some rules read (exploration noise, TD3's smoothing and delay, SAC's temperature)"""
 
 
-def check_reads(name: str, cfg: Any) -> None:
+def check_reads(name: str, cfg: Any, task: Any = None) -> None:
     """UserError naming a rule-specific setting that cfg sets (away from its default) and rule `name` never
-    reads, or a relabelling setting that the relabelling cfg asks for leaves nothing to act on: accepted, it
-    would change nothing."""
+    reads, or a relabelling setting that the relabelling cfg asks for (or the task's success, where a task
+    is given) leaves nothing to act on: accepted, it would change nothing."""
     defaults = {f.name: f.default for f in dataclasses.fields(cfg)}
     for field in sorted(RULE_FIELDS - RULES[name].reads):
         if getattr(cfg, field) != defaults[field]:
@@ -286,6 +294,8 @@ def check_reads(name: str, cfg: Any) -> None:
         if getattr(cfg, field) and not (relabels and cfg.her == "future"):
             raise UserError(f"{field}={getattr(cfg, field)}: it picks among future relabels; it needs her=future "
                             f"and her_k > 0 (here her={cfg.her}, her_k={cfg.her_k})")
+    if task is not None:
+        check_moved(cfg, task)
     if cfg.her_next == 1 and cfg.her_moved:
         raise UserError(f"her_moved={cfg.her_moved} with her_next=1: every future relabel takes the next step, so "
                         "her_moved picks nothing; lower her_next or drop her_moved")

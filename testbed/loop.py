@@ -161,7 +161,7 @@ def resolve(task_name: str, agent_name: str, seed: int, overrides: list[str], bu
     except ValueError as e:
         raise UserError(str(e)) from None
     agent_cfg = build(spec.config_cls, parts["agent"], agent_name)
-    spec.check(agent_cfg)
+    spec.check(agent_cfg, task)
     return Run(task, spec, seed, train_cfg, agent_cfg, budget, run_dir, settings=choice,
                settings_applied=tuple(shipped))
 

@@ -43,9 +43,10 @@ class AgentSpec:
     """its agents can put their networks and updates on another device (testbed.protocols.Movable)"""
     starts_from_run: bool = False
     """its agents can start from another run's policy, `--init-from` (testbed.protocols.StartsFromRun)"""
-    check: Callable[[Any], None] = lambda cfg: None
-    """refuses (UserError) a config this agent could not honour for a reason its config class cannot see
-    (a setting only another learning rule reads); run on every resolve, so a grid's dry run finds it"""
+    check: Callable[[Any, Task], None] = lambda cfg, task: None
+    """refuses (UserError) a config this agent could not honour on the task for a reason its config class
+    cannot see (a setting only another learning rule reads, one the task's success ignores); run on every
+    resolve, so a grid's dry run finds it"""
 
     @property
     def takes_demos(self) -> bool:

@@ -349,3 +349,17 @@ def test_relabelling_settings_that_would_change_nothing_are_refused():
     assert OffPolicyAgent(push, OffPolicyConfig(her_moved=0.5), "ddpg").her == HerConfig("future", 4.0, 0.5, 0.05)
     with pytest.raises(UserError, match="does not ask where the object is"):
         OffPolicyAgent(TASKS["HandManipulateBlockRotateZ"], OffPolicyConfig(her_moved=0.5), "ddpg")
+
+
+def test_her_moved_on_a_rotation_task_is_refused_when_the_run_resolves(tmp_path):
+    """The refusal comes from the run's check, before a folder is written, so a grid's dry run finds it."""
+    from testbed.loop import resolve
+    from testbed.types import Budget
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(UserError, match="does not ask where the object is"):
+        resolve("HandManipulateBlockRotateZ", "td3_her", 0, ["her_moved=0.5"], Budget(env_steps=1000), run_dir)
+    assert not run_dir.exists()
+    for agent in ("her_bc", "ddpg_her"):  # a rule of its own (her_bc's `rule` setting) and a fixed one
+        extra = ["demos=fetch-push/scripted100-push-v0"] if agent == "her_bc" else []
+        resolve("FetchPush", agent, 0, ["her_moved=0.5", *extra], Budget(env_steps=1000), run_dir)
