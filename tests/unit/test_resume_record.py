@@ -41,3 +41,15 @@ def test_older_runs_count_their_cpu_only_if_in_process_throughout():
     assert not counts_all_cpu({**started, "resumes": [{"changed": {"n_workers": [1, 0]}}]})
     assert counts_all_cpu({"train": {"n_workers": 0}})
     assert not counts_all_cpu({"train": {"n_workers": 0}, "resumes": [{"changed": {"n_workers": [0, 2]}}]})
+
+
+def test_the_metrics_cpu_counts_the_env_workers(tmp_path):
+    """With every env in two worker processes, the run's cpu_s is more than the CPU this process spent on the
+    whole call: the workers' stepping is in it (the main process's own timer alone could not exceed it)."""
+    import time
+
+    run = resolve("FetchPush", "ppo", 0, ["n_workers=2", "n_envs=2", "torch_threads=1"], Budget(env_steps=1000),
+                  tmp_path / "run")
+    before = time.process_time()
+    rows = train(run)
+    assert rows[-1]["cpu_s"] > time.process_time() - before
