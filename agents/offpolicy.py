@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents import conservative
 from agents.cloning import cloning_loss
 from agents.guide import ReachGuide
 from agents.nets import INITS, one_thread
@@ -197,7 +198,8 @@ class OffPolicyAgent:
     def update_on(self, s: Sample) -> dict[str, float]:
         """One gradient step of the critic(s) and, when due, the actor on sample s; returns losses (with what
         `after_update` adds). The critic loss, summed over critics, is the mean over rows of
-        weights * sum over targets of weight_k * (Q(x, a) - y_k)^2 (the rule's td_errors). With precision
+        weights * sum over targets of weight_k * (Q(x, a) - y_k)^2 (the rule's td_errors), plus with
+        `conservative` its weighted gap (agents/conservative.py; logged apart). With precision
         bf16 the step's matrix products run in bfloat16 (torch.autocast; weights and Adam stay fp32)."""
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16"):
             return self._step_on(s)
@@ -214,14 +216,20 @@ class OffPolicyAgent:
         q = values(pred, 2)  # (n critics, N)
         if s.weights is not None:
             errors = self.on_device(s.weights) * errors
-        critic_loss = errors.mean(dim=1).sum()
+        td_loss = critic_loss = errors.mean(dim=1).sum()
+        more: dict[str, float] = {}
+        if self.cfg.conservative and (w := conservative.weight(self.cfg, self.updates)) > 0:
+            gap = conservative.conservative_gap(self.rule, self.nets, x, q, self.cfg.conservative_samples)
+            critic_loss = td_loss + w * gap.mean(dim=1).sum()
+            more = {"conservative_gap": gap[0].detach().mean().item()}
         actor_due, grads = self.actor_due(), None
         imitate = self.imitation_rows(s.batch) if actor_due and self.cfg.self_imitation else None
         if actor_due and self.cfg.same_params:  # the actor's loss through the critic before its step
             actor_loss, extra, logged = self.actor_loss(x, a, imitate)
             grads = torch.autograd.grad(actor_loss, list(self.nets.actor.parameters()))
         self.critic_step(critic_loss)
-        losses = {"critic_loss": critic_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item()}
+        losses = {"critic_loss": td_loss.detach().item() / q.shape[0], "q_mean": q[0].detach().mean().item(),
+                  **more}
         action_grad = self.action_grad(x) if self.wants_action_grad else None
         if actor_due:
             if grads is None:

@@ -115,6 +115,15 @@ class OffPolicyConfig:
     actor's inputs keep their meaning) or update (they go on tracking the new data, as from scratch: the
     inputs drift under the pretrained actor, which alone took a bc start on FetchPush from 0.55 to 0.05
     within 6,000 env steps, bench/RESULTS.md)"""
+    conservative: Annotated[float, at_least(0)] = 0.0
+    """weight of a conservative critic term (CQL's logsumexp form, agents/conservative.py) added to the critic
+    loss: per row, the logsumexp of each critic's values at the actor's action and conservative_samples uniform
+    random actions, less the value at the stored action; it holds the critics' values down off the data, so
+    the actor cannot climb to actions they overrate (after --init-from, the dip once the actor moves). 0 = none"""
+    conservative_samples: Annotated[int, between(1, 64)] = 3
+    """uniform random actions per row in the conservative term (besides the actor's own)"""
+    conservative_updates: Annotated[int, between(0, 100_000_000)] = 0
+    """updates over which the conservative weight falls linearly to 0, from the first; 0 = held throughout"""
     workers: Annotated[int, between(1, 64)] = 1
     """emulated openai/baselines workers: every cycle each worker collects one rollout of n_envs envs into
     its own replay, and every update draws batch_size transitions from each worker's replay (batch_size x

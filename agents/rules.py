@@ -302,6 +302,10 @@ def check_reads(name: str, cfg: Any, task: Any = None) -> None:
     if cfg.self_imitation and not relabels:
         raise UserError(f"self_imitation={cfg.self_imitation}: it clones HER-relabelled rows, and her={cfg.her} "
                         f"her_k={cfg.her_k} relabels none; use ddpg_her, td3_her or sac_her")
+    for field in ("conservative_samples", "conservative_updates"):
+        if not cfg.conservative and getattr(cfg, field) != defaults[field]:
+            raise UserError(f"{field}={getattr(cfg, field)}: it shapes the conservative term, which is off; set "
+                            "conservative=W or drop it")
     if not cfg.self_imitation_filter and not cfg.self_imitation:
         raise UserError("self_imitation_filter=false: it filters self_imitation, which is off; set "
                         "self_imitation=W or drop it")

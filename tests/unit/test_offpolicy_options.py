@@ -341,7 +341,8 @@ def test_relabelling_settings_that_would_change_nothing_are_refused():
                          (OffPolicyConfig(her="final", her_moved=0.5), "needs her=future"),
                          (OffPolicyConfig(her_k=0, her_next=0.5), "needs her=future"),
                          (OffPolicyConfig(her_next=1.0, her_moved=0.5), "her_moved picks nothing"),
-                         (OffPolicyConfig(self_imitation_filter=False), "which is off")]:
+                         (OffPolicyConfig(self_imitation_filter=False), "which is off"),
+                         (OffPolicyConfig(conservative_updates=100), "conservative term, which is off")]:
         with pytest.raises(UserError, match=message):
             check_reads("ddpg", cfg)
     check_reads("ddpg", OffPolicyConfig(her_moved=0.5, self_imitation=1.0, self_imitation_filter=False))
@@ -363,3 +364,43 @@ def test_her_moved_on_a_rotation_task_is_refused_when_the_run_resolves(tmp_path)
     for agent in ("her_bc", "ddpg_her"):  # a rule of its own (her_bc's `rule` setting) and a fixed one
         extra = ["demos=fetch-push/scripted100-push-v0"] if agent == "her_bc" else []
         resolve("FetchPush", agent, 0, ["her_moved=0.5", *extra], Budget(env_steps=1000), run_dir)
+
+
+def test_the_conservative_gap_is_the_logsumexp_over_sampled_actions_less_the_stored_value():
+    from agents import conservative
+
+    push = TASKS["FetchPush"]
+    agent = OffPolicyAgent(push, OffPolicyConfig(hidden=16, layers=1), "td3")
+    x, a = torch.randn(5, push.obs_dim + push.goal_dim), torch.rand(5, 4) * 2 - 1
+    q = agent.nets.critic(x, a)  # (2, 5)
+    torch.manual_seed(3)
+    gap = conservative.conservative_gap(agent.rule, agent.nets, x, q, 2)
+    torch.manual_seed(3)
+    uniform = torch.rand(2, 5, 4) * 2 - 1
+    sampled = torch.stack([agent.nets.critic(x, agent.nets.actor(x)), *(agent.nets.critic(x, u) for u in uniform)])
+    expected = torch.logsumexp(sampled, dim=0) - np.log(3) - q
+    assert torch.allclose(gap, expected, atol=1e-5)
+    cfg = OffPolicyConfig(conservative=2.0, conservative_updates=100)
+    assert [conservative.weight(cfg, u) for u in (0, 50, 100, 500)] == [2.0, 1.0, 0.0, 0.0]
+    assert conservative.weight(OffPolicyConfig(conservative=2.0), 10**6) == 2.0
+
+
+def test_a_conservative_critic_rates_the_stored_actions_above_random_ones():
+    """The same replay (one constant action) and updates with and without the term: with it, the critic's
+    values at uniform random actions fall below its values at the stored action by more."""
+    task = TASKS["FetchPush"]
+    gaps = []
+    for weight in (0.0, 5.0):
+        torch.manual_seed(0)
+        agent = OffPolicyAgent(task, OffPolicyConfig(conservative=weight, hidden=64, batch_size=128), "ddpg",
+                               seed=0)
+        with Collector(task, n_envs=2, n_workers=0, seed=0) as c:
+            agent.observe(c.rollout(lambda o: np.full((2, 4), 0.5, np.float32)))
+        for _ in range(50):
+            losses = agent.update()
+        x, _, a, _ = agent.tensors(agent.sample_batch().batch)
+        with torch.no_grad():
+            off = agent.nets.critic(x, torch.rand_like(a) * 2 - 1)[0].mean()
+            gaps.append((agent.nets.critic(x, a)[0].mean() - off).item())
+    assert "conservative_gap" in losses
+    assert gaps[1] > gaps[0] + 0.5
