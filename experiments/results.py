@@ -39,7 +39,7 @@ class Curve:
     cpu_s: np.ndarray | None = None
     """(n,) the run's CPU seconds (its process's and its env workers'), where they count all of it"""
     pretrain_cpu_s: float = 0.0
-    """CPU seconds of the run it started from (bc pretraining)"""
+    """CPU seconds of the run it started from (bc pretraining), counted as `run_cpu_s` counts them"""
     machine: str = "unrecorded"
     """the machine it trained on (config.json's machine: CPU, cores, instruction sets), for its CPU-hours"""
 
@@ -57,7 +57,7 @@ class Curve:
         i = len(self.steps) - 1 if upto is None else int(np.flatnonzero(self.steps >= upto)[0])
         if self.cpu_s is not None:
             return (float(self.cpu_s[i]) + self.pretrain_cpu_s) / 3600.0
-        return (float(self.wall_s[i]) + self.pretrain_cpu_s) * self.cpus / 3600.0
+        return (float(self.wall_s[i]) * self.cpus + self.pretrain_cpu_s) / 3600.0
 
     def hours_to(self, level: float = THRESHOLD) -> float | None:
         at = self.steps_to(level)
@@ -115,6 +115,17 @@ def counts_all_cpu(config: dict[str, Any]) -> bool:
     return all(int(t.get("n_workers", 1)) == 0 for t in segments(config))
 
 
+def run_cpu_s(rows: list[dict[str, Any]], config: dict[str, Any]) -> float:
+    """All the CPU seconds a run cost by its last metrics row: its cpu_s where that counts every process
+    (counts_all_cpu), else its wall time x the CPUs it kept busy; 0 for a run with no rows."""
+    if not rows:
+        return 0.0
+    last = rows[-1]
+    if counts_all_cpu(config) and "cpu_s" in last:
+        return float(last["cpu_s"])
+    return float(last["wall_s"]) * _cpus(config)
+
+
 def _curve(seed: int, rows: list[dict[str, Any]], column: str, config: dict[str, Any], budget: int) -> Curve | None:
     kept = [r for r in rows if isinstance(r.get(column), int | float) and np.isfinite(r[column])]
     if not kept:
@@ -150,8 +161,8 @@ def load(preset: Preset, report_dir: Path) -> list[Group]:
             group = groups.setdefault((task, view.label), Group(task, row, view, budget, config=config))
             curve = _curve(seed, rows, view.column, config, budget) if rows else None
             if curve is not None and row.pretrain is not None:
-                pre = _metrics(pretrain_dir(report_dir, task, name, seed))
-                curve.pretrain_cpu_s = float(pre[-1].get("cpu_s", pre[-1]["wall_s"])) if pre else 0.0
+                pre = pretrain_dir(report_dir, task, name, seed)
+                curve.pretrain_cpu_s = run_cpu_s(_metrics(pre), _config(pre))
             if curve is not None:
                 group.curves.append(curve)
     out = list(groups.values())

@@ -173,3 +173,16 @@ def test_the_answer_of_a_one_family_grid_names_no_family_ahead(tmp_path):
     text = answer(load(grid, tmp_path), grid)[-1]
     assert text.endswith("Every row here is model-free: this grid compares no families.")
     assert "family ahead" not in text
+
+
+def test_a_runs_cpu_counts_its_workers_once_and_pretraining_is_not_scaled_by_the_runs_cpus():
+    from experiments.results import Curve, run_cpu_s
+
+    rows = [{"wall_s": 10.0, "cpu_s": 5.0}]
+    assert run_cpu_s(rows, {"cpu_s_counts_workers": True}) == 5.0
+    assert run_cpu_s(rows, {"train": {"n_workers": 0, "torch_threads": 1}}) == 5.0  # in-process throughout
+    assert run_cpu_s(rows, {"train": {"n_workers": 1, "torch_threads": 1}}) == 20.0  # workers uncounted: wall x 2
+    assert run_cpu_s([], {}) == 0.0
+    old = Curve(0, np.array([1000.0]), np.array([0.5]), np.array([3600.0]), cpus=2, finished=True,
+                pretrain_cpu_s=1800.0)
+    assert old.cpu_hours() == pytest.approx(2.5)  # 1 h wall x 2 CPUs, plus half an hour of pretraining
