@@ -6,23 +6,25 @@ data finds no overrated actions there. N rows, X inputs, A action, n critics, K 
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch
 from torch import Tensor
 
-from agents.rules import Nets, values
+from agents.offpolicy_config import OffPolicyConfig
+from agents.rules import Nets, Rule, values
 
 
-def conservative_gap(rule: Any, nets: Nets, x: Tensor, q_data: Tensor, samples: int) -> Tensor:
-    """Each critic's logsumexp of its values at K = 1 + samples actions (the rule's exploring action and
-    `samples` uniform ones in [-1, 1]) less log K, less its value q_data (n, N) at the stored action: (n, N).
-    A row's gap is at most max_k Q(x, a_k) - Q(x, a); it shrinks as the critics rate the stored action above
-    the others. Gradients reach the critics only (the sampled actions are constants)."""
+def conservative_gap(rule: Rule, nets: Nets, x: Tensor, q_data: Tensor, samples: int) -> Tensor:
+    """Each critic's logsumexp of its values at K = 1 + samples actions (the rule's own action at x: DDPG's and
+    TD3's deterministic one, SAC's a sample; and `samples` uniform ones in [-1, 1]) less log K, less its value
+    q_data (n, N) at the stored action: (n, N). A row's gap is at most max_k Q(x, a_k) - Q(x, a); it shrinks as
+    the critics rate the stored action above the others. Gradients reach the critics only (the sampled actions
+    are constants). With few samples (CQL uses ~10) the logsumexp is a biased estimate; the term costs K more
+    critic passes over the batch, every critic of an ensemble."""
     n_rows = x.shape[0]
     with torch.no_grad():
-        pi = rule.act(nets, x, True)  # (N, A): the actor's own (SAC: a sample), the action it would take
-        uniform = torch.rand((samples, *pi.shape), device=x.device, dtype=pi.dtype) * 2 - 1
+        pi = rule.act(nets, x, True).float()  # (N, A); fp32 also under bf16 autocast: the uniform draws stay
+        uniform = torch.rand((samples, *pi.shape), device=x.device) * 2 - 1  # unquantised
         actions = torch.cat([pi.unsqueeze(0), uniform]).reshape(-1, pi.shape[-1])  # (K N, A)
     k = samples + 1
     q = values(rule.predict(nets, x.repeat(k, 1), actions), 2)  # (n, K N)
@@ -30,9 +32,11 @@ def conservative_gap(rule: Any, nets: Nets, x: Tensor, q_data: Tensor, samples: 
     return torch.logsumexp(q, dim=1) - math.log(k) - q_data.float()
 
 
-def weight(cfg: Any, updates: int) -> float:
-    """The term's weight at this update: `conservative`, falling linearly to 0 over conservative_updates
-    updates from the first (0: held throughout)."""
+def weight(cfg: OffPolicyConfig, updates: int) -> float:
+    """The term's weight at update number `updates` (counted from the first, ddpgfd's pretraining included):
+    `conservative` through the critic warmup, then falling linearly to 0 over conservative_updates updates
+    (0: held throughout)."""
     if not cfg.conservative_updates:
         return cfg.conservative
-    return cfg.conservative * max(0.0, 1.0 - updates / cfg.conservative_updates)
+    after = max(0, updates - cfg.critic_warmup * cfg.n_batches)
+    return cfg.conservative * max(0.0, 1.0 - after / cfg.conservative_updates)

@@ -220,6 +220,8 @@ class OffPolicyAgent:
         more: dict[str, float] = {}
         if self.cfg.conservative and (w := conservative.weight(self.cfg, self.updates)) > 0:
             gap = conservative.conservative_gap(self.rule, self.nets, x, q, self.cfg.conservative_samples)
+            if s.weights is not None:  # the importance weights correct it as they correct the TD errors
+                gap = self.on_device(s.weights) * gap
             critic_loss = td_loss + w * gap.mean(dim=1).sum()
             more = {"conservative_gap": gap[0].detach().mean().item()}
         actor_due, grads = self.actor_due(), None

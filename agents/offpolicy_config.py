@@ -123,7 +123,8 @@ class OffPolicyConfig:
     conservative_samples: Annotated[int, between(1, 64)] = 3
     """uniform random actions per row in the conservative term (besides the actor's own)"""
     conservative_updates: Annotated[int, between(0, 100_000_000)] = 0
-    """updates over which the conservative weight falls linearly to 0, from the first; 0 = held throughout"""
+    """updates over which the conservative weight falls linearly to 0 once the critic warmup is over (it is
+    held through the warmup); 0 = held throughout"""
     workers: Annotated[int, between(1, 64)] = 1
     """emulated openai/baselines workers: every cycle each worker collects one rollout of n_envs envs into
     its own replay, and every update draws batch_size transitions from each worker's replay (batch_size x

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from agents.nets import ACTIVATIONS, Critics, DeterministicActor, QuantileCritics, SquashedGaussianActor, polyak_update
 from testbed.errors import UserError
+from testbed.tasks import Task
 
 
 class Nets(nn.Module):
@@ -267,9 +268,9 @@ class TQC(SAC):
         return (alpha * logp - nets.critic(x, a).mean(0)).mean(), logp.detach()
 
 
-def check_moved(cfg: Any, task: Any) -> None:
-    """UserError for her_moved on a task whose success ignores where the object is (a Hand rotation task,
-    FetchReach has no object but its goal is the gripper's position, so it passes)."""
+def check_moved(cfg: Any, task: Task) -> None:
+    """UserError for her_moved on a task whose success ignores where the object is: the Hand rotation tasks.
+    The Fetch tasks pass (FetchReach's goal is the gripper's position)."""
     if cfg.her_moved and not (task.family == "fetch" or task.pose_goal and not task.ignore_position):
         raise UserError(f"her_moved: {task.name}'s success does not ask where the object is; it serves the "
                         "Fetch object tasks and the Hand tasks whose goal holds a position")
@@ -280,7 +281,7 @@ RULE_FIELDS = frozenset().union(*(r.reads for r in RULES.values()))
 """settings that only some rules read (exploration noise, TD3's smoothing and delay, SAC's temperature)"""
 
 
-def check_reads(name: str, cfg: Any, task: Any = None) -> None:
+def check_reads(name: str, cfg: Any, task: Task | None = None) -> None:
     """UserError naming a rule-specific setting that cfg sets (away from its default) and rule `name` never
     reads, or a relabelling setting that the relabelling cfg asks for (or the task's success, where a task
     is given) leaves nothing to act on: accepted, it would change nothing."""

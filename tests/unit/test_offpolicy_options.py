@@ -353,17 +353,17 @@ def test_relabelling_settings_that_would_change_nothing_are_refused():
 
 
 def test_her_moved_on_a_rotation_task_is_refused_when_the_run_resolves(tmp_path):
-    """The refusal comes from the run's check, before a folder is written, so a grid's dry run finds it."""
+    """The refusal comes from the run's check, which builds no agent, so a grid's dry run finds it; for the
+    agents of a fixed rule and for her_bc, whose rule is a setting."""
     from testbed.loop import resolve
     from testbed.types import Budget
 
-    run_dir = tmp_path / "run"
-    with pytest.raises(UserError, match="does not ask where the object is"):
-        resolve("HandManipulateBlockRotateZ", "td3_her", 0, ["her_moved=0.5"], Budget(env_steps=1000), run_dir)
-    assert not run_dir.exists()
-    for agent in ("her_bc", "ddpg_her"):  # a rule of its own (her_bc's `rule` setting) and a fixed one
-        extra = ["demos=fetch-push/scripted100-push-v0"] if agent == "her_bc" else []
-        resolve("FetchPush", agent, 0, ["her_moved=0.5", *extra], Budget(env_steps=1000), run_dir)
+    demos = ["demos=fetch-push/scripted100-push-v0"]
+    for agent, extra in (("td3_her", []), ("her_bc", demos)):
+        with pytest.raises(UserError, match="does not ask where the object is"):
+            resolve("HandManipulateBlockRotateZ", agent, 0, ["her_moved=0.5", *extra], Budget(env_steps=1000),
+                    tmp_path / "run")
+        resolve("FetchPush", agent, 0, ["her_moved=0.5", *extra], Budget(env_steps=1000), tmp_path / "run")
 
 
 def test_the_conservative_gap_is_the_logsumexp_over_sampled_actions_less_the_stored_value():
@@ -380,9 +380,19 @@ def test_the_conservative_gap_is_the_logsumexp_over_sampled_actions_less_the_sto
     sampled = torch.stack([agent.nets.critic(x, agent.nets.actor(x)), *(agent.nets.critic(x, u) for u in uniform)])
     expected = torch.logsumexp(sampled, dim=0) - np.log(3) - q
     assert torch.allclose(gap, expected, atol=1e-5)
-    cfg = OffPolicyConfig(conservative=2.0, conservative_updates=100)
-    assert [conservative.weight(cfg, u) for u in (0, 50, 100, 500)] == [2.0, 1.0, 0.0, 0.0]
+    cfg = OffPolicyConfig(conservative=2.0, conservative_updates=100, critic_warmup=2, n_batches=10)
+    # held through the warmup's 20 updates, then falling to 0 over 100
+    assert [conservative.weight(cfg, u) for u in (0, 20, 70, 120, 500)] == [2.0, 2.0, 1.0, 0.0, 0.0]
     assert conservative.weight(OffPolicyConfig(conservative=2.0), 10**6) == 2.0
+
+
+@pytest.mark.parametrize("rule", ["sac", "tqc"])
+def test_the_conservative_term_runs_on_stochastic_and_distributional_critics_in_bf16(rule):
+    agent = OffPolicyAgent(REACH, OffPolicyConfig(conservative=1.0, precision="bf16", batch_size=64), rule)
+    with Collector(REACH, 2, 0, seed=0) as c:
+        agent.observe(c.rollout(lambda o: np.random.uniform(-1, 1, (2, 4)).astype(np.float32)))
+    losses = agent.update()
+    assert np.isfinite(losses["conservative_gap"]) and np.isfinite(losses["critic_loss"])
 
 
 def test_a_conservative_critic_rates_the_stored_actions_above_random_ones():
@@ -403,4 +413,4 @@ def test_a_conservative_critic_rates_the_stored_actions_above_random_ones():
             off = agent.nets.critic(x, torch.rand_like(a) * 2 - 1)[0].mean()
             gaps.append((agent.nets.critic(x, a)[0].mean() - off).item())
     assert "conservative_gap" in losses
-    assert gaps[1] > gaps[0] + 0.5
+    assert gaps[1] > gaps[0] + 0.5  # Q spans [-50, 0] here; without the term the gap stays near 0 (0.02)

@@ -186,3 +186,18 @@ def test_a_runs_cpu_counts_its_workers_once_and_pretraining_is_not_scaled_by_the
     old = Curve(0, np.array([1000.0]), np.array([0.5]), np.array([3600.0]), cpus=2, finished=True,
                 pretrain_cpu_s=1800.0)
     assert old.cpu_hours() == pytest.approx(2.5)  # 1 h wall x 2 CPUs, plus half an hour of pretraining
+
+
+def test_a_pipeline_rows_cpu_adds_its_pretraining_run_counted_by_that_runs_own_settings(tmp_path):
+    from experiments.grid import pretrain_dir
+
+    grid = make_grid("t", {"tasks": ["FetchReach"], "agents": ["bc>ddpg_her@finetune"], "seeds": "0",
+                           "steps": 3000, "demo_episodes": 10})
+    _fake_run(cell_dir(tmp_path, "FetchReach", "bc>ddpg_her@finetune", 0), [0.5, 0.9, 0.9],
+              cpu_s_counts_workers=True)
+    # the bc run kept one env worker and predates counting its CPU: its 10 s of wall count as 2 CPUs'
+    _fake_run(pretrain_dir(tmp_path, "FetchReach", "bc>ddpg_her@finetune", 0), [0.5], agent="bc",
+              train={"n_workers": 1, "torch_threads": 1})
+    curve = load(grid, tmp_path)[0].curves[0]
+    assert curve.pretrain_cpu_s == pytest.approx(20.0)
+    assert curve.cpu_hours() == pytest.approx((108.0 + 20.0) / 3600)  # the run's own 3 x 36 CPU-s, then bc's

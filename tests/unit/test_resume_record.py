@@ -45,10 +45,13 @@ def test_older_runs_count_their_cpu_only_if_in_process_throughout():
 
 def test_the_metrics_cpu_counts_the_env_workers(tmp_path):
     """With every env in two worker processes, the run's cpu_s is more than the CPU this process spent on the
-    whole call: the workers' stepping is in it (the main process's own timer alone could not exceed it)."""
+    whole call: the workers' stepping is in it (the main process's own timer alone could not exceed it). It
+    holds while the workers' CPU within the run outweighs what this process spends outside the run's timer
+    (building the agent, spawning, the last save): here ~2x."""
     import time
 
-    run = resolve("FetchPush", "ppo", 0, ["n_workers=2", "n_envs=2", "torch_threads=1"], Budget(env_steps=1000),
+    run = resolve("FetchPush", "ppo", 0, ["n_workers=2", "n_envs=2", "torch_threads=1", "n_cycles=2"],
+                  Budget(env_steps=2000),
                   tmp_path / "run")
     before = time.process_time()
     rows = train(run)
