@@ -14,13 +14,18 @@ from agents.offpolicy_config import OffPolicyConfig
 from agents.rules import Nets, Rule, values
 
 
-def conservative_gap(rule: Rule, nets: Nets, x: Tensor, q_data: Tensor, samples: int) -> Tensor:
+def conservative_gap(rule: Rule, nets: Nets, x: Tensor, q_data: Tensor, samples: int,
+                     floor: Tensor | None = None) -> tuple[Tensor, float]:
     """Each critic's logsumexp of its values at K = 1 + samples actions (the rule's own action at x: DDPG's and
     TD3's deterministic one, SAC's a sample; and `samples` uniform ones in [-1, 1]) less log K, less its value
-    q_data (n, N) at the stored action: (n, N). A row's gap is at most max_k Q(x, a_k) - Q(x, a); it shrinks as
+    q_data (n, N) at the stored action, (n, N). A row's gap is at most max_k Q(x, a_k) - Q(x, a); it shrinks as
     the critics rate the stored action above the others. Gradients reach the critics only (the sampled actions
     are constants). With few samples (CQL uses ~10) the logsumexp is a biased estimate; the term costs K more
-    critic passes over the batch, every critic of an ensemble."""
+    critic passes over the batch, every critic of an ensemble.
+
+    With a floor (N,) (Cal-QL), the value at the rule's own action enters no lower than the row's floor, so
+    where the critics already rate the actor below the data's own return the term no longer pushes it down.
+    -> (the gaps, the share of the first critic's rows the floor lifted; 0.0 without one)"""
     n_rows = x.shape[0]
     with torch.no_grad():
         pi = rule.act(nets, x, True).float()  # (N, A); fp32 also under bf16 autocast: the uniform draws stay
@@ -29,7 +34,12 @@ def conservative_gap(rule: Rule, nets: Nets, x: Tensor, q_data: Tensor, samples:
     k = samples + 1
     q = values(rule.predict(nets, x.repeat(k, 1), actions), 2)  # (n, K N)
     q = q.reshape(q.shape[0], k, n_rows).float()
-    return torch.logsumexp(q, dim=1) - math.log(k) - q_data.float()
+    floored = 0.0
+    if floor is not None:
+        own = q[:, :1]  # (n, 1, N): the rule's action
+        floored = (own[0, 0] < floor).float().mean().item()
+        q = torch.cat([torch.maximum(own, floor.float()), q[:, 1:]], dim=1)
+    return torch.logsumexp(q, dim=1) - math.log(k) - q_data.float(), floored
 
 
 def weight(cfg: OffPolicyConfig, updates: int) -> float:

@@ -93,17 +93,20 @@ class DDPGfDAgent(OffPolicyAgent):
         slots = sample_slots(self.tree, cfg.batch_size, self.rng)
         slots = np.minimum(slots, self._held() - 1)  # a zero-priority leaf is never drawn; this is a guard
         is_demo = slots < self.n_demo
-        parts = []
+        parts, floors = [], []
         for store, idx in ((self.demos, slots[is_demo]), (self.replay, slots[~is_demo] - self.n_demo)):
             if idx.size:
                 ep, t = idx // horizon, idx % horizon
                 b = store.gather(ep, t, self.her, self.task.reward, self.rng)
                 parts.append((b, *store.n_step(ep, t, b.goal, cfg.n_step, self.gamma, self.task.reward)))
+                if cfg.conservative_floor:
+                    floors.append(store.returns(ep, t, b.goal, self.gamma, self.task.reward))
         order = np.concatenate([slots[is_demo], slots[~is_demo]])
         batch = parts[0][0] if len(parts) == 1 else concat(parts[0][0], parts[1][0])
         ret_n, obs_n, disc_n = (np.concatenate([p[i] for p in parts]) for i in (1, 2, 3))
         weights = importance_weights(self.tree, order, self._held(), cfg.beta)
-        return Sample(batch, self.gamma, weights, (TDTerm(ret_n, obs_n, disc_n, cfg.n_step_weight),), order)
+        return Sample(batch, self.gamma, weights, (TDTerm(ret_n, obs_n, disc_n, cfg.n_step_weight),), order,
+                      floor=np.concatenate(floors) if floors else None)
 
     def after_update(self, done: Updated) -> dict[str, float]:
         """The rows' new priorities (td^2 + lambda_grad |dQ/da|^2 + eps (+ eps_demo for demo rows))^alpha."""

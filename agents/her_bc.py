@@ -20,7 +20,7 @@ import torch
 from agents.cloning import cloning_loss
 from agents.offpolicy import OffPolicyAgent
 from agents.offpolicy_config import OffPolicyConfig
-from agents.samples import Sample
+from agents.samples import Sample, joined
 from demos.replay import concat, demo_replay, load_demos
 from testbed.config import FRACTION, at_least, between, config_class, one_of
 from testbed.errors import UserError
@@ -90,9 +90,9 @@ class HerBCAgent(OffPolicyAgent):
         """batch_size agent transitions (HER-relabelled) followed by demo_batch_size demo transitions (their
         goals relabelled only as demo_her says); one-step targets."""
         cfg = self.cfg
-        rl = self.replay.sample(cfg.batch_size, self.her, self.task.reward, self.rng)
-        demo = self.demos.sample(cfg.demo_batch_size, self.demo_her, self.task.reward, self.rng)
-        return Sample(concat(rl, demo), self.gamma)
+        rl, rl_floor = self.rows(self.replay, cfg.batch_size, self.her)
+        demo, demo_floor = self.rows(self.demos, cfg.demo_batch_size, self.demo_her)
+        return Sample(concat(rl, demo), self.gamma, floor=joined(rl_floor, demo_floor))
 
     def actor_terms(self, x: torch.Tensor, a: torch.Tensor,
                     loss: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:

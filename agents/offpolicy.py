@@ -188,8 +188,18 @@ class OffPolicyAgent:
         n_step > 1 each row's gamma^steps."""
         n = self.cfg.batch_size * self.cfg.workers
         if self.cfg.n_step == 1:
-            return Sample(self.replay.sample(n, self.her, self.task.reward, self.rng), self.gamma)
-        return Sample(*self.replay.sample_n_step(n, self.her, self.task.reward, self.rng, self.cfg.n_step, self.gamma))
+            batch, floor = self.rows(self.replay, n, self.her)
+            return Sample(batch, self.gamma, floor=floor)
+        batch, discount, floor = self.replay.sample_n_step(n, self.her, self.task.reward, self.rng, self.cfg.n_step,
+                                                           self.gamma, self.cfg.conservative_floor)
+        return Sample(batch, discount, floor=floor)
+
+    def rows(self, replay: EpisodeReplay | WorkerReplays, n: int, her: HerConfig) -> tuple[Batch, np.ndarray | None]:
+        """n one-step rows of `replay` relabelled by `her`, and with conservative_floor their reference values
+        (N,) (their episodes' returns towards their goals), else None."""
+        if self.cfg.conservative_floor:
+            return replay.sample_returns(n, her, self.task.reward, self.rng, self.gamma)
+        return replay.sample(n, her, self.task.reward, self.rng), None
 
     def update(self) -> dict[str, float]:
         """One gradient step on a sampled batch; returns losses."""
@@ -219,11 +229,15 @@ class OffPolicyAgent:
         td_loss = critic_loss = errors.mean(dim=1).sum()
         more: dict[str, float] = {}
         if self.cfg.conservative and (w := conservative.weight(self.cfg, self.updates)) > 0:
-            gap = conservative.conservative_gap(self.rule, self.nets, x, q, self.cfg.conservative_samples)
+            floor = None if s.floor is None else self.on_device(s.floor)
+            gap, floored = conservative.conservative_gap(self.rule, self.nets, x, q, self.cfg.conservative_samples,
+                                                         floor)
             if s.weights is not None:  # the importance weights correct it as they correct the TD errors
                 gap = self.on_device(s.weights) * gap
             critic_loss = td_loss + w * gap.mean(dim=1).sum()
             more = {"conservative_gap": gap[0].detach().mean().item()}
+            if floor is not None:
+                more["conservative_floored"] = floored
         actor_due, grads = self.actor_due(), None
         imitate = self.imitation_rows(s.batch) if actor_due and self.cfg.self_imitation else None
         if actor_due and self.cfg.same_params:  # the actor's loss through the critic before its step

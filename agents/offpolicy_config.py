@@ -99,7 +99,8 @@ class OffPolicyConfig:
     """LayerNorm in the critics' hidden layers (REDQ/RLPD-style critics stay stable at high update ratios)"""
     critic_warmup: Annotated[int, at_least(0, 1_000_000)] = 0
     """cycles at the start in which only the critic learns: after --init-from, a random critic then
-    cannot undo the pretrained actor"""
+    cannot undo the pretrained actor. Counted as critic_warmup x n_batches updates from the first, so ddpgfd's
+    pretraining updates on the demos count towards it"""
     anchor: Annotated[float, at_least(0)] = 0.0
     """after --init-from: weight of an L2 pull of the actor's deterministic actions towards the start policy's
     (a frozen copy) on every actor update's states, falling linearly to 0 over anchor_updates actor updates,
@@ -125,6 +126,12 @@ class OffPolicyConfig:
     conservative_updates: Annotated[int, between(0, 100_000_000)] = 0
     """updates over which the conservative weight falls linearly to 0 once the critic warmup is over (it is
     held through the warmup); 0 = held throughout"""
+    conservative_floor: bool = False
+    """calibrate the conservative term (Cal-QL, Nakamoto et al. 2023): the value at the actor's action enters it
+    no lower than the row's reference value, the discounted return of its stored episode towards its goal (the
+    last reward held after the horizon), so the critics are not pushed below what the data's own policy earned
+    (the demos' success). The return carries no entropy bonus, so under SAC's soft values (sac_her, rlpd) it
+    sits below them by about the bonus / (1 - gamma), and binds less"""
     workers: Annotated[int, between(1, 64)] = 1
     """emulated openai/baselines workers: every cycle each worker collects one rollout of n_envs envs into
     its own replay, and every update draws batch_size transitions from each worker's replay (batch_size x

@@ -14,7 +14,7 @@ from typing import Annotated
 
 from agents.offpolicy import OffPolicyAgent
 from agents.offpolicy_config import OffPolicyConfig
-from agents.samples import Sample
+from agents.samples import Sample, joined
 from demos.replay import concat, demo_replay, load_demos
 from testbed.config import Range, config_class, one_of
 from testbed.replay import HER_STRATEGIES, HerConfig
@@ -63,6 +63,6 @@ class RLPDAgent(OffPolicyAgent):
         """batch_size rows: the agent's own (HER-relabelled), then demo_fraction of them from the demos (their
         goals relabelled as demo_her says); one-step targets."""
         n_demo = int(round(self.cfg.batch_size * self.cfg.demo_fraction))
-        own = self.replay.sample(self.cfg.batch_size - n_demo, self.her, self.task.reward, self.rng)
-        demo = self.demos.sample(n_demo, self.demo_her, self.task.reward, self.rng)
-        return Sample(concat(own, demo), self.gamma)
+        own, own_floor = self.rows(self.replay, self.cfg.batch_size - n_demo, self.her)
+        demo, demo_floor = self.rows(self.demos, n_demo, self.demo_her)
+        return Sample(concat(own, demo), self.gamma, floor=joined(own_floor, demo_floor))

@@ -303,7 +303,7 @@ def check_reads(name: str, cfg: Any, task: Task | None = None) -> None:
     if cfg.self_imitation and not relabels:
         raise UserError(f"self_imitation={cfg.self_imitation}: it clones HER-relabelled rows, and her={cfg.her} "
                         f"her_k={cfg.her_k} relabels none; use ddpg_her, td3_her or sac_her")
-    for field in ("conservative_samples", "conservative_updates"):
+    for field in ("conservative_samples", "conservative_updates", "conservative_floor"):
         if not cfg.conservative and getattr(cfg, field) != defaults[field]:
             raise UserError(f"{field}={getattr(cfg, field)}: it shapes the conservative term, which is off; set "
                             "conservative=W or drop it")

@@ -33,6 +33,8 @@ class Sample(NamedTuple):
     weights: importance weights (N,) of the rows' squared TD errors, or None (all 1)
     more: further TD targets of the same rows, each weighted in the critic loss (ddpgfd's n-step loss)
     slots: the rows' places in the replay (N,), handed on to `after_update` (priorities), or None
+    floor: the rows' reference values (N,), their stored episodes' returns towards their goals, under which the
+        conservative term does not push the actor's action's value (conservative_floor, Cal-QL), or None
     """
 
     batch: Batch
@@ -40,6 +42,12 @@ class Sample(NamedTuple):
     weights: np.ndarray | None = None
     more: tuple[TDTerm, ...] = ()
     slots: np.ndarray | None = None
+    floor: np.ndarray | None = None
+
+
+def joined(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
+    """Two parts' per-row arrays (N,), (M,) as one (N + M,), or None where the parts have none."""
+    return None if a is None or b is None else np.concatenate([a, b])
 
 
 class Updated(NamedTuple):

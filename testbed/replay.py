@@ -135,13 +135,15 @@ class EpisodeReplay:
         return np.minimum(np.searchsorted(weights, rng.random(n) * weights[-1], side="right"), self.size - 1)
 
     def sample_n_step(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator, steps: int,
-                      gamma: float) -> tuple[Batch, np.ndarray]:
+                      gamma: float, returns: bool = False) -> tuple[Batch, np.ndarray, np.ndarray | None]:
         """As `sample`, with reward the `steps`-step return towards each (relabelled) goal and next_obs the
-        observation to bootstrap from. -> (batch, its bootstrap discount (n,))."""
+        observation to bootstrap from. -> (batch, its bootstrap discount (n,), with `returns` each row's
+        `returns` to the horizon (n,), else None)."""
         ep, t = self.draw(n, rng)
         b = self.gather(ep, t, her, reward_fn, rng)
         ret, boot_obs, discount = self.n_step(ep, t, b.goal, steps, gamma, reward_fn)
-        return b._replace(reward=ret, next_obs=boot_obs), discount
+        to_end = self.returns(ep, t, b.goal, gamma, reward_fn) if returns else None
+        return b._replace(reward=ret, next_obs=boot_obs), discount, to_end
 
     def gather(self, ep: np.ndarray, t: np.ndarray, her: HerConfig, reward_fn: RewardFn,
                rng: np.random.Generator) -> Batch:
@@ -200,6 +202,23 @@ class EpisodeReplay:
         valid = k[None, :] < steps[:, None]
         ret = (r * valid * gamma ** k[None, :]).sum(1).astype(np.float32)
         return ret, self.obs[ep, t + steps], (gamma**steps).astype(np.float32)
+
+    def returns(self, ep: np.ndarray, t: np.ndarray, goal: np.ndarray, gamma: float,
+                reward_fn: RewardFn) -> np.ndarray:
+        """Each row's discounted return towards `goal` (N, G) from step t (N,) of its stored episode ep (N,)
+        to the horizon, the last step's reward taken to go on for ever after (the episode is truncated, not
+        ended: what sits at the goal at the end stays there, what is away stays away); the value of the
+        policy that collected the episode, as Cal-QL's reference. -> (N,)"""
+        to_horizon, _, _ = self.n_step(ep, t, goal, self.horizon, gamma, reward_fn)
+        last = np.asarray(reward_fn(self.achieved[ep, self.horizon], goal), np.float64)  # (N,): the last step's
+        return to_horizon + (gamma ** (self.horizon - t) * last / (1.0 - gamma)).astype(np.float32)
+
+    def sample_returns(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator,
+                       gamma: float) -> tuple[Batch, np.ndarray]:
+        """As `sample`, with each row's `returns` towards its (relabelled) goal. -> (batch, returns (n,))"""
+        ep, t = self.draw(n, rng)
+        b = self.gather(ep, t, her, reward_fn, rng)
+        return b, self.returns(ep, t, b.goal, gamma, reward_fn)
 
     def all_episodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(obs, achieved, desired, actions) of every held episode, oldest first not guaranteed."""
@@ -266,12 +285,26 @@ class WorkerReplays:
         return Batch(*(np.concatenate(cols) for cols in zip(*batches)))
 
     def sample_n_step(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator, steps: int,
-                      gamma: float) -> tuple[Batch, np.ndarray]:
+                      gamma: float, returns: bool = False) -> tuple[Batch, np.ndarray, np.ndarray | None]:
         """EpisodeReplay.sample_n_step, n / workers from every worker's replay."""
         per = self._per_worker(n)
-        parts = [p.sample_n_step(per, her, reward_fn, rng, steps, gamma) for p in self.parts]
-        batch = Batch(*(np.concatenate(cols) for cols in zip(*(b for b, _ in parts))))
-        return batch, np.concatenate([d for _, d in parts])
+        batch, discount, to_end = self._joined([p.sample_n_step(per, her, reward_fn, rng, steps, gamma, returns)
+                                                for p in self.parts])
+        return batch, discount, to_end
+
+    def sample_returns(self, n: int, her: HerConfig, reward_fn: RewardFn, rng: np.random.Generator,
+                       gamma: float) -> tuple[Batch, np.ndarray]:
+        """EpisodeReplay.sample_returns, n / workers from every worker's replay."""
+        per = self._per_worker(n)
+        batch, to_end = self._joined([p.sample_returns(per, her, reward_fn, rng, gamma) for p in self.parts])
+        return batch, to_end
+
+    @staticmethod
+    def _joined(parts: list[tuple[Any, ...]]) -> tuple[Any, ...]:
+        """The workers' (batch, per-row arrays (or None)...) tuples, joined in worker order."""
+        batch = Batch(*(np.concatenate(cols) for cols in zip(*(part[0] for part in parts))))
+        arrays = [None if column[0] is None else np.concatenate(column) for column in zip(*(p[1:] for p in parts))]
+        return (batch, *arrays)
 
     def _per_worker(self, n: int) -> int:
         per, rest = divmod(n, len(self.parts))

@@ -235,7 +235,8 @@ def test_n_step_targets_sum_the_relabelled_rewards_and_bootstrap_n_steps_later(w
     ep.obs[0, :, 0] = np.arange(REACH.horizon + 1)
     for w in range(workers):
         replay.add(ep, w) if workers > 1 else replay.add(ep)
-    b, disc = replay.sample_n_step(512, HerConfig("future", 4), REACH.reward, rng, n, gamma)
+    b, disc, floor = replay.sample_n_step(512, HerConfig("future", 4), REACH.reward, rng, n, gamma)
+    assert floor is None  # drawn only when asked
     t = b.obs[:, 0].astype(int)
     steps = np.minimum(n, REACH.horizon - t)
     assert (t == REACH.horizon - 1).any() and (steps == n).any()  # cut at the horizon and not
@@ -374,12 +375,21 @@ def test_the_conservative_gap_is_the_logsumexp_over_sampled_actions_less_the_sto
     x, a = torch.randn(5, push.obs_dim + push.goal_dim), torch.rand(5, 4) * 2 - 1
     q = agent.nets.critic(x, a)  # (2, 5)
     torch.manual_seed(3)
-    gap = conservative.conservative_gap(agent.rule, agent.nets, x, q, 2)
+    gap, floored = conservative.conservative_gap(agent.rule, agent.nets, x, q, 2)
+    assert floored == 0.0
     torch.manual_seed(3)
     uniform = torch.rand(2, 5, 4) * 2 - 1
     sampled = torch.stack([agent.nets.critic(x, agent.nets.actor(x)), *(agent.nets.critic(x, u) for u in uniform)])
     expected = torch.logsumexp(sampled, dim=0) - np.log(3) - q
     assert torch.allclose(gap, expected, atol=1e-5)
+    # a floor under the actor's action only: half a unit above the first critic's value there on rows 0 and 2,
+    # below it on the others; the uniform actions' values stay as they are
+    floor = sampled[0, 0] + torch.tensor([0.5, -0.5, 0.5, -0.5, -0.5])
+    torch.manual_seed(3)
+    lifted, floored = conservative.conservative_gap(agent.rule, agent.nets, x, q, 2, floor)
+    want = torch.logsumexp(torch.cat([torch.maximum(sampled[:1], floor), sampled[1:]]), 0) - np.log(3) - q
+    assert floored == pytest.approx(0.4) and torch.allclose(lifted, want, atol=1e-5)
+    assert not torch.allclose(lifted, expected, atol=1e-3)
     cfg = OffPolicyConfig(conservative=2.0, conservative_updates=100, critic_warmup=2, n_batches=10)
     # held through the warmup's 20 updates, then falling to 0 over 100
     assert [conservative.weight(cfg, u) for u in (0, 20, 70, 120, 500)] == [2.0, 2.0, 1.0, 0.0, 0.0]
@@ -414,3 +424,64 @@ def test_a_conservative_critic_rates_the_stored_actions_above_random_ones():
             gaps.append((agent.nets.critic(x, a)[0].mean() - off).item())
     assert "conservative_gap" in losses
     assert gaps[1] > gaps[0] + 0.5  # Q spans [-50, 0] here; without the term the gap stays near 0 (0.02)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_returns_sum_the_relabelled_rewards_to_the_horizon_and_hold_the_last_one(workers):
+    """returns = sum_{k=t}^{T-1} gamma^(k-t) r(achieved[k+1], goal) + gamma^(T-t) r(achieved[T], goal) / (1 - gamma),
+    row by row against the stored episode (obs[..., 0] holds the step); in the critic's range [-1/(1-gamma), 0]."""
+    rng, gamma, horizon = np.random.default_rng(4), 0.9, REACH.horizon
+    dims = (horizon, REACH.obs_dim, REACH.goal_dim, REACH.act_dim)
+    replay = EpisodeReplay(10_000, *dims) if workers == 1 else WorkerReplays(workers, 10_000, *dims)
+    stored = []
+    for w in range(workers):
+        ep = _episodes(REACH, 2, rng)  # episodes of their own in every worker: obs[..., 1] says which
+        ep.obs[:, :, 0] = np.arange(horizon + 1)
+        ep.obs[:, :, 1] = len(stored) + np.arange(2)[:, None]
+        stored += list(ep.achieved)
+        replay.add(ep, w) if workers > 1 else replay.add(ep)
+    b, ret = replay.sample_returns(512, HerConfig("future", 4), REACH.reward, rng, gamma)
+    t, which = b.obs[:, 0].astype(int), b.obs[:, 1].astype(int)
+    assert len(set(which)) == len(stored)
+    assert (ret < -1).any() and (ret > -1 / (1 - gamma)).any() and (ret == 0).any()  # successes, failures, mixes
+    assert ret.min() >= -1 / (1 - gamma) - 1e-4 and ret.max() <= 0
+    for i in range(0, 512, 7):
+        r = REACH.reward(stored[which[i]][t[i] + 1:], np.repeat(b.goal[i][None], horizon - t[i], 0))
+        want = sum(gamma**k * x for k, x in enumerate(r)) + gamma ** (horizon - t[i]) * r[-1] / (1 - gamma)
+        assert ret[i] == pytest.approx(want, abs=1e-4)
+    _, _, to_end = replay.sample_n_step(64, HerConfig("future", 4), REACH.reward, rng, 3, gamma, returns=True)
+    assert to_end.shape == (64,)  # the n-step draw gives them too
+
+
+def test_a_floored_conservative_term_stops_pushing_the_actors_value_below_the_datas_return():
+    """The same replay and updates, the actor held (critic warmup), the conservative term with and without the
+    floor: without it the critic's value at the actor's action sinks far below the stored episodes' own
+    returns (measured: 78-96 below, 3 seeds), with it only what the push at the uniform actions drags along
+    (9-11 below)."""
+    task, below = TASKS["FetchPush"], {}
+    for floor in (False, True):
+        torch.manual_seed(0)
+        cfg = OffPolicyConfig(conservative=5.0, conservative_floor=floor, gamma=0.5, critic_warmup=1000,
+                              hidden=64, batch_size=128)
+        agent = OffPolicyAgent(task, cfg, "ddpg", seed=0)
+        with Collector(task, n_envs=2, n_workers=0, seed=0) as c:
+            agent.observe(c.rollout(lambda o: np.full((2, 4), 0.5, np.float32)))
+        for _ in range(100):
+            losses = agent.update()
+        b, ret = agent.replay.sample_returns(512, agent.her, task.reward, np.random.default_rng(1), agent.gamma)
+        x = agent.tensors(b)[0]
+        with torch.no_grad():
+            below[floor] = (torch.from_numpy(ret) - agent.nets.critic(x, agent.nets.actor(x))[0]).mean().item()
+        assert ("conservative_floored" in losses) == floor
+    assert below[False] > 3 * below[True] > 0, below
+
+
+def test_the_floor_needs_the_conservative_term_and_reaches_n_step_updates_too():
+    from agents.rules import check_reads
+
+    with pytest.raises(UserError, match="conservative term, which is off"):
+        check_reads("ddpg", OffPolicyConfig(conservative_floor=True))
+    agent = OffPolicyAgent(REACH, OffPolicyConfig(conservative=1.0, conservative_floor=True, n_step=3,
+                                                  batch_size=16), "ddpg")
+    agent.observe(_episodes(REACH, 2, np.random.default_rng(0)))
+    assert agent.sample_batch().floor.shape == (16,) and "conservative_floored" in agent.update()

@@ -261,3 +261,37 @@ def test_a_setting_only_another_rule_reads_is_refused_not_ignored(agent, tmp_pat
         else:
             with pytest.raises(UserError, match=f"{field}=.*{name} does not read it"):
                 resolve("FetchReach", agent, 0, given, Budget(epochs=1), tmp_path)
+
+
+@pytest.mark.parametrize("name", ["her_bc", "ddpgfd", "rlpd"])
+def test_every_recipe_hands_the_floor_of_its_own_and_demo_rows_to_the_update(monkeypatch, name):
+    """conservative_floor in a recipe that draws its own batch: each row's floor is its stored episode's
+    return towards its goal (rows whose goal the episode reaches by the end earn more than -1/(1-gamma)), one
+    per row, and the update logs what the floor lifted; without the setting no floor is drawn."""
+    import agents.her_bc as hb
+    import agents.rlpd as rp
+
+    module, config, agent_cls = {"her_bc": (hb, hb.HerBCConfig, hb.HerBCAgent),
+                                 "ddpgfd": (fd, fd.DDPGfDConfig, fd.DDPGfDAgent),
+                                 "rlpd": (rp, rp.RLPDConfig, rp.RLPDAgent)}[name]
+    rng = np.random.default_rng(0)
+    demos, own = _episodes(2, rng), _episodes(2, rng)
+    for tag, episodes in ((100, demos), (0, own)):  # obs[..., 0] says the step, obs[..., 1] which episode
+        episodes.obs[:, :, 0] = np.arange(REACH.horizon + 1)
+        episodes.obs[:, :, 1] = tag + np.arange(2)[:, None]
+    monkeypatch.setattr(module, "load_demos", lambda task, dataset_id: demos)
+    for floor in (False, True):
+        torch.manual_seed(0)
+        cfg = config(demos="x", batch_size=16, hidden=16, layers=2, conservative=1.0, conservative_floor=floor,
+                     **({"demo_batch_size": 16} if name == "her_bc" else {}))
+        agent = agent_cls(REACH, cfg, seed=0)
+        agent.observe(own)
+        s = agent.sample_batch()
+        losses = agent.update()
+        assert ("conservative_floored" in losses) == floor and (s.floor is not None) == floor
+    t, which = s.batch.obs[:, 0].astype(int), s.batch.obs[:, 1].astype(int)
+    assert s.floor.shape == t.shape and {0, 100} <= set(which // 100 * 100)  # own rows and demo rows
+    for i in range(t.size):  # each row's floor is the return of its own stored episode, from its own step
+        store = agent.demos if which[i] >= 100 else agent.replay
+        want = store.returns(which[i:i + 1] % 100, t[i:i + 1], s.batch.goal[i:i + 1], agent.gamma, REACH.reward)
+        assert s.floor[i] == pytest.approx(want[0], abs=1e-5)
