@@ -14,7 +14,8 @@
 Prints per agent: the bc start, the test success of each epoch, the dip (start minus the lowest test success
 after the switch; the target: <= 0.2; also start minus the lowest mean of 3 consecutive tests, since the lowest
 of 25 readings of 20 episodes each sits ~0.2 under a steady policy's success by noise alone) and the env steps
-to 0.9. The from-scratch figures to compare with are
+to 0.9. Run again with the same arguments, it resumes a killed run and reprints a finished one. The
+from-scratch figures to compare with are
 the tuned runs of bench/RESULTS.md (chapter 1: FetchPush 0.9 at a median of 220k env steps).
 """
 
@@ -76,10 +77,12 @@ def main() -> None:
         run_dir = out / f"{name}_{args.task}{noisy}_s{args.seed}"
         given = [o for o in extra.split(",") if o]
         demos = ["--demos", dataset] if agent in ("rlpd", "her_bc", "ddpgfd") else []
-        if not (run_dir / "metrics.csv").exists():
+        if not (run_dir / "config.json").exists():
             testbed("train", "--task", args.task, "--agent", agent, *demos, "--init-from", str(bc_dir),
                     "--seed", str(args.seed), "--steps", str(args.steps), "--out", str(run_dir),
                     "n_test=20", "n_cycles=10", *given)
+        elif not runs.read_config(run_dir).get("finished"):  # a killed run goes on from its last checkpoint
+            testbed("train", "--resume", str(run_dir))
         rows = runs.read_metrics(run_dir)
         curve = [r["test_success_rate"] for r in rows]
         first = next((int(r["env_steps"]) for r in rows if r["test_success_rate"] >= 0.9), None)

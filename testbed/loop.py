@@ -291,7 +291,8 @@ def train(run: Run, resume: bool = False, on_epoch: OnEpoch | None = None) -> li
     started = [f for f in START_SETTINGS if getattr(run.agent_cfg, f, False)]
     if run.init_from is None and not resume and started:
         raise UserError(f"{', '.join(started)} act on the start policy of --init-from RUN; give one, or drop them")
-    if run.init_from is not None and not resume:
+    if run.init_from is not None and not (resume and (run.run_dir / "checkpoint.pt").exists()):
+        # a resume that finds no checkpoint (the run died before its first epoch) starts over: from the source
         source, state = init_source(Path(run.init_from), run.task)
         if not run.spec.starts_from_run:
             raise UserError(f"agent {run.spec.name!r} cannot start from another run (--init-from)")

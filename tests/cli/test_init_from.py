@@ -44,6 +44,21 @@ def test_fine_tuning_starts_from_the_bc_policy(bc_run, tmp_path, agent):
     assert float(_rows(scratch)[0]["test_success_rate"]) <= 0.5
 
 
+def test_a_fine_tune_killed_before_its_first_epoch_resumes_from_the_bc_policy(bc_run, tmp_path):
+    """A resume that finds no checkpoint starts the run over, and a fine-tune's start is its source policy,
+    not a fresh network (which the same tiny epoch leaves at <= 0.5, the test above)."""
+    out = tmp_path / "killed"
+    tiny = ["n_cycles=1", "n_batches=5", "critic_warmup=1"]
+    res = cli("train", "--task", "FetchReach", "--agent", "ddpg_her", "--epochs", "1", "--out", str(out),
+              "--init-from", str(bc_run), *tiny)
+    assert res.returncode == 0, res.stderr
+    for f in ("checkpoint.pt", "metrics.csv", "best.pt", "policy.pt"):  # as a kill in the first epoch leaves it
+        (out / f).unlink(missing_ok=True)
+    res = cli("train", "--resume", str(out), "--epochs", "1")
+    assert res.returncode == 0, res.stderr
+    assert float(_rows(out)[0]["test_success_rate"]) >= 0.8
+
+
 @pytest.mark.parametrize("agent", ["ddpg_her", "ppo"])
 @pytest.mark.parametrize("init_norm", ["keep", "update"])
 def test_fine_tuning_keeps_the_bc_normalisers_unless_told(bc_run, tmp_path, agent, init_norm):
