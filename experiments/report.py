@@ -11,10 +11,11 @@ from pathlib import Path
 from typing import Any
 
 from experiments import figures, stats
-from experiments.grid import demo_expert
+from experiments.grid import demo_expert, eval_every
 from experiments.presets import Preset
 from experiments.results import THRESHOLD, Group, changed_fields, final_matrix, fmt_interval, load
 from experiments.thesis import thesis_section
+from testbed.errors import UserError
 from testbed.runs import segments
 from testbed.tasks import TASKS
 
@@ -154,13 +155,16 @@ def answer(groups: list[Group], preset: Preset) -> list[str]:
 
 
 def protocol(groups: list[Group], preset: Preset) -> list[str]:
-    """The protocol as the runs' own config.json files record it: budget, test interval, test episodes."""
+    """The protocol as the runs' own config.json files record it: budget, test interval, test episodes (the
+    test interval the preset's, where a task has no run yet)."""
     lines = ["", "## Protocol", "", "| task | env | reward | budget (env steps) | a test every | test episodes |",
              "|---|---|---|---|---|---|"]
     for task in preset.tasks:
         t = TASKS[task]
         recorded = {(g.config.get("budget") or {}).get("eval_every") for g in groups if g.task == task and g.config}
-        every = ", ".join(f"{e:,}" if e else "every epoch" for e in sorted(recorded, key=lambda e: e or 0)) or "-"
+        every = ", ".join(f"{e:,}" if e else "every epoch" for e in sorted(recorded, key=lambda e: e or 0))
+        if not every:  # no run of the task yet: what the grid will give its runs
+            every = planned_eval_every(preset, task)
         lines.append(f"| {task} | {t.env_id} | {t.reward_type} | {preset.task_steps(task):,} | {every} | "
                      f"{preset.n_test} |")
     trains = [t for g in groups if g.config for t in segments(g.config)]
@@ -176,6 +180,15 @@ def protocol(groups: list[Group], preset: Preset) -> list[str]:
         lines += ["", f"Each run stops at its first test with success >= {preset.until:g} (`until`): its curve and "
                   "its figures hold that reading to the end of the budget."]
     return lines
+
+
+def planned_eval_every(preset: Preset, task: str) -> str:
+    """The test interval the grid gives the task's runs (its own, or its rows' common epoch size), as the
+    protocol table writes it; "-" where the grid cannot say."""
+    try:
+        return f"{eval_every(preset, task):,} (no run yet)"
+    except UserError:
+        return "-"
 
 
 def row_settings(groups: list[Group], preset: Preset) -> list[str]:

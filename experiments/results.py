@@ -34,10 +34,9 @@ class Curve:
     steps: np.ndarray
     success: np.ndarray
     wall_s: np.ndarray
-    cpus: int
+    cpu_s: np.ndarray
+    """(n,) the CPU seconds the run had cost by each evaluation, as `cpu_seconds` counts them"""
     finished: bool
-    cpu_s: np.ndarray | None = None
-    """(n,) the run's CPU seconds (its process's and its env workers'), where they count all of it"""
     pretrain_cpu_s: float = 0.0
     """CPU seconds of the run it started from (bc pretraining), counted as `run_cpu_s` counts them"""
     machine: str = "unrecorded"
@@ -51,13 +50,9 @@ class Curve:
         return stats.steps_to(level, self.steps, self.success)
 
     def cpu_hours(self, upto: float | None = None) -> float:
-        """CPU-hours spent to the evaluation at env steps `upto` (default: the whole run), pretraining included:
-        the CPU seconds the run logged where they count all its processes, else its wall time x the CPUs it
-        kept busy."""
+        """CPU-hours spent to the evaluation at env steps `upto` (default: the whole run), pretraining included."""
         i = len(self.steps) - 1 if upto is None else int(np.flatnonzero(self.steps >= upto)[0])
-        if self.cpu_s is not None:
-            return (float(self.cpu_s[i]) + self.pretrain_cpu_s) / 3600.0
-        return (float(self.wall_s[i]) * self.cpus + self.pretrain_cpu_s) / 3600.0
+        return (float(self.cpu_s[i]) + self.pretrain_cpu_s) / 3600.0
 
     def hours_to(self, level: float = THRESHOLD) -> float | None:
         at = self.steps_to(level)
@@ -116,26 +111,27 @@ def counts_all_cpu(config: dict[str, Any]) -> bool:
 
 
 def run_cpu_s(rows: list[dict[str, Any]], config: dict[str, Any]) -> float:
-    """All the CPU seconds a run cost by its last metrics row: its cpu_s where that counts every process
-    (counts_all_cpu), else its wall time x the CPUs it kept busy; 0 for a run with no rows."""
-    if not rows:
-        return 0.0
-    last = rows[-1]
-    if counts_all_cpu(config) and "cpu_s" in last:
-        return float(last["cpu_s"])
-    return float(last["wall_s"]) * _cpus(config)
+    """All the CPU seconds a run cost by its last metrics row (`cpu_seconds`); 0 for a run with no rows."""
+    return float(cpu_seconds(rows, config)[-1]) if rows else 0.0
+
+
+def cpu_seconds(rows: list[dict[str, Any]], config: dict[str, Any]) -> np.ndarray:
+    """The CPU seconds a run had cost by each of its metrics rows (n,): its cpu_s where that counts every
+    process (counts_all_cpu) and every row has it, else its wall time x the CPUs it kept busy. One choice per
+    run, so a curve never mixes the two."""
+    if counts_all_cpu(config) and all("cpu_s" in r for r in rows):
+        return np.array([float(r["cpu_s"]) for r in rows])
+    return np.array([float(r.get("wall_s", 0.0)) for r in rows]) * _cpus(config)
 
 
 def _curve(seed: int, rows: list[dict[str, Any]], column: str, config: dict[str, Any], budget: int) -> Curve | None:
-    kept = [r for r in rows if isinstance(r.get(column), int | float) and np.isfinite(r[column])]
+    kept = [i for i, r in enumerate(rows) if isinstance(r.get(column), int | float) and np.isfinite(r[column])]
     if not kept:
         return None
-    success = np.array([float(r[column]) for r in kept])
+    at = [rows[i] for i in kept]
     finished = bool(config.get("finished", int(rows[-1]["env_steps"]) >= budget))  # runs before the flag: steps
-    cpu = np.array([float(r["cpu_s"]) for r in kept]) if counts_all_cpu(config) and all("cpu_s" in r for r in kept) \
-        else None
-    return Curve(seed, np.array([float(r["env_steps"]) for r in kept]), success,
-                 np.array([float(r.get("wall_s", 0.0)) for r in kept]), _cpus(config), finished, cpu,
+    return Curve(seed, np.array([float(r["env_steps"]) for r in at]), np.array([float(r[column]) for r in at]),
+                 np.array([float(r.get("wall_s", 0.0)) for r in at]), cpu_seconds(rows, config)[kept], finished,
                  machine=machine_label(config))
 
 
@@ -200,8 +196,7 @@ def hold_stopped(group: Group, until: float) -> None:
         c.steps = np.concatenate([c.steps, extra])
         c.success = np.concatenate([c.success, np.full(extra.size, c.success[-1])])
         c.wall_s = np.concatenate([c.wall_s, np.full(extra.size, c.wall_s[-1])])
-        if c.cpu_s is not None:
-            c.cpu_s = np.concatenate([c.cpu_s, np.full(extra.size, c.cpu_s[-1])])
+        c.cpu_s = np.concatenate([c.cpu_s, np.full(extra.size, c.cpu_s[-1])])
 
 
 def changed_fields(config: dict[str, Any]) -> dict[str, Any]:

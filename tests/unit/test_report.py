@@ -176,16 +176,20 @@ def test_the_answer_of_a_one_family_grid_names_no_family_ahead(tmp_path):
 
 
 def test_a_runs_cpu_counts_its_workers_once_and_pretraining_is_not_scaled_by_the_runs_cpus():
-    from experiments.results import Curve, run_cpu_s
+    from experiments.results import Curve, cpu_seconds, run_cpu_s
 
     rows = [{"wall_s": 10.0, "cpu_s": 5.0}]
     assert run_cpu_s(rows, {"cpu_s_counts_workers": True}) == 5.0
     assert run_cpu_s(rows, {"train": {"n_workers": 0, "torch_threads": 1}}) == 5.0  # in-process throughout
     assert run_cpu_s(rows, {"train": {"n_workers": 1, "torch_threads": 1}}) == 20.0  # workers uncounted: wall x 2
     assert run_cpu_s([], {}) == 0.0
-    old = Curve(0, np.array([1000.0]), np.array([0.5]), np.array([3600.0]), cpus=2, finished=True,
-                pretrain_cpu_s=1800.0)
-    assert old.cpu_hours() == pytest.approx(2.5)  # 1 h wall x 2 CPUs, plus half an hour of pretraining
+    # a run resumed after cpu_s began to be logged (its cpu_s restarting near 0) is read one way throughout
+    resumed = [{"wall_s": 10.0}, {"wall_s": 20.0, "cpu_s": 1.0}]
+    alone = {"train": {"n_workers": 0, "torch_threads": 1}}
+    assert list(cpu_seconds(resumed, alone)) == [10.0, 20.0] and run_cpu_s(resumed, alone) == 20.0
+    curve = Curve(0, np.array([1000.0]), np.array([0.5]), np.array([3600.0]), np.array([7200.0]), finished=True,
+                  pretrain_cpu_s=1800.0)
+    assert curve.cpu_hours() == pytest.approx(2.5)  # 2 CPU-hours of its own, plus half an hour of pretraining
 
 
 def test_a_pipeline_rows_cpu_adds_its_pretraining_run_counted_by_that_runs_own_settings(tmp_path):
@@ -201,3 +205,18 @@ def test_a_pipeline_rows_cpu_adds_its_pretraining_run_counted_by_that_runs_own_s
     curve = load(grid, tmp_path)[0].curves[0]
     assert curve.pretrain_cpu_s == pytest.approx(20.0)
     assert curve.cpu_hours() == pytest.approx((108.0 + 20.0) / 3600)  # the run's own 3 x 36 CPU-s, then bc's
+
+
+def test_the_protocol_gives_a_task_without_runs_the_test_interval_its_runs_will_get(tmp_path):
+    grid = make_grid("t", {"tasks": ["FetchReach", "FetchPush"], "agents": ["ddpg_her"], "seeds": "0",
+                           "steps": 40000, "eval_every": {"*": 1000, "FetchPush": 20000}})
+    _fake_run(cell_dir(tmp_path, "FetchReach", "ddpg_her", 0), [0.5, 1.0, 1.0, 1.0], budget={"eval_every": 1000})
+    write_report(grid, tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    assert "| FetchReach | FetchReach-v4 | sparse | 40,000 | 1,000 | 20 |" in md
+    assert "| FetchPush | FetchPush-v4 | sparse | 40,000 | 20,000 (no run yet) | 20 |" in md
+    grid = make_grid("u", {"tasks": ["FetchReach", "FetchPush"], "agents": ["ddpg_her"], "seeds": "0",
+                           "steps": 40000})
+    write_report(grid, tmp_path)  # no interval of the grid's own: the rows' epoch (ddpg_her's on FetchPush)
+    md = (tmp_path / "report.md").read_text()
+    assert "| FetchPush | FetchPush-v4 | sparse | 40,000 | 10,000 (no run yet) | 20 |" in md
