@@ -138,6 +138,9 @@ def recorded_preset(report_dir: Path) -> Preset:
     try:
         data = json.loads(marker.read_text())
         data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        # a folder written before stop_early went per task holds row = env steps: the same stop on every task
+        stops = data.get("stop_early", {})
+        data["stop_early"] = {row: v if isinstance(v, dict) else {"*": v} for row, v in stops.items()}
         return Preset(**data)
     except (json.JSONDecodeError, UnicodeDecodeError, TypeError, AttributeError):
         raise UserError(f"{marker} is corrupt or of an older testbed; rerun `testbed compare` into a new "

@@ -81,7 +81,7 @@ def plot_curves(groups: list[Group], preset: Preset, report_dir: Path) -> None:
                 mid, lo, hi = iqm_band(success)
                 (line,) = ax.plot(runs[0].steps[:k], mid, color=c, linestyle=style, linewidth=1.4)
                 ax.fill_between(runs[0].steps[:k], lo, hi, color=c, alpha=0.12, linewidth=0)
-                if g.row.name in preset.stop_early:
+                if preset.stops_early(task, g.row.name):
                     ax.plot(runs[0].steps[k - 1], mid[-1], marker="x", color=c, markersize=7)
             handles[g.view.label] = line
         ax.set_title(task, fontsize=10)

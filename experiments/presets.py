@@ -17,7 +17,7 @@ file of the same form (`--grid FILE`) or command-line lists (`--tasks ... --agen
     [agent_overrides]
     her_bc = ["demo_batch_size=128"]
     [stop_early]                  # rows too slow for the budget: they stop here, and the report says so
-    mpc_ensemble = 50000
+    mpc_ensemble = 50000          # or per task: {"*" = 30000, FetchPush = 50000}
 
 The protocol is the grid's, the same for every row of a task: the budget in env steps, the evaluation
 points, the test episodes, the plain start states (a row that trains from other starts says so in its name).
@@ -66,8 +66,9 @@ class Preset:
     until: float | None = None
     """stop each run at its first test with success >= until (1.0: a run stops once solved); the report
     holds a stopped run's last success to the end of the budget"""
-    stop_early: dict[str, int] = field(default_factory=dict)
-    """rows too slow for the task's budget and the env steps they stop at (the report marks them)"""
+    stop_early: dict[str, dict[str, int]] = field(default_factory=dict)
+    """rows too slow for the task's budget and the env steps they stop at, by task pattern (fnmatch, later
+    patterns win; a task no pattern names trains the full budget); the report marks them"""
     order: str = "longest"
     """which cells start first: longest (the dearest first: the grid ends soonest) or listed (task by task,
     row by row, seed by seed: a grid stopped part way holds whole rows and tasks)"""
@@ -81,9 +82,14 @@ class Preset:
         matched = [v for pattern, v in self.eval_every.items() if fnmatchcase(task, pattern)]
         return matched[-1] if matched else None
 
+    def stops_early(self, task: str, row: str) -> int | None:
+        """The env steps at which the row stops on the task, short of the task's budget; None: it trains it all."""
+        matched = [v for pattern, v in self.stop_early.get(row, {}).items() if fnmatchcase(task, pattern)]
+        return matched[-1] if matched and matched[-1] < self.task_steps(task) else None
+
     def row_steps(self, task: str, row: str) -> int:
         """The env steps a row trains on the task: the task's budget, or less where the row stops early."""
-        return min(self.task_steps(task), self.stop_early.get(row, self.task_steps(task)))
+        return self.stops_early(task, row) or self.task_steps(task)
 
     def budget(self, task: str, row: str, eval_every: int | None) -> Budget:
         return Budget(env_steps=self.row_steps(task, row), success=self.until, eval_every=eval_every)
@@ -189,7 +195,7 @@ def make_grid(name: str, data: dict[str, Any]) -> Preset:
         raise UserError(f"grid {name}: agent_overrides must be a table of row = [\"field=value\", ...]")
     stop = data.get("stop_early", {})
     if not isinstance(stop, dict):
-        raise UserError(f"grid {name}: stop_early must be a table of row = env steps")
+        raise UserError(f"grid {name}: stop_early must be a table of row = env steps (or row = {{task = env steps}})")
     strays = sorted(set(data.get("improvement", [])) - set(agents) - {"*"}) if isinstance(
         data.get("improvement", []), list) else []
     if strays:
@@ -211,7 +217,8 @@ def make_grid(name: str, data: dict[str, Any]) -> Preset:
                   n_test=ints["n_test"], demo_episodes=ints["demo_episodes"], overrides=overrides,
                   agent_overrides=agent_overrides, improvement=_pair(data.get("improvement", []), name),
                   until=None if until is None else float(until),
-                  stop_early=_per_task(stop, "stop_early", name, tasks) if stop else {}, order=order)
+                  stop_early={row: _per_task(v, f"stop_early.{row}", name, tasks) for row, v in stop.items()},
+                  order=order)
 
 
 def _pair(value: Any, name: str) -> tuple[str, ...]:

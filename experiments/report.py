@@ -50,8 +50,9 @@ def _seeds(g: Group, preset: Preset) -> str:
 
 def _note(g: Group, preset: Preset) -> str:
     notes = []
-    if g.row.name in preset.stop_early:
-        notes.append(f"stopped early at {preset.stop_early[g.row.name]:,} of {preset.task_steps(g.task):,} env steps")
+    stop = preset.stops_early(g.task, g.row.name)
+    if stop is not None:
+        notes.append(f"stopped early at {stop:,} of {preset.task_steps(g.task):,} env steps")
     seeds_on = {m: [str(c.seed) for c in g.done if c.machine == m] for m in sorted({c.machine for c in g.done})}
     if len(seeds_on) > 1:  # CPU-hours of different CPUs are not one figure: say which seeds ran where
         on = "; ".join(f"{m} (seed{'s' * (len(s) > 1)} {', '.join(s)})" for m, s in seeds_on.items())
@@ -113,7 +114,7 @@ def short_board(groups: list[Group], preset: Preset) -> list[str]:
     for g in groups:
         if g.done:
             hours = g.cpu_hours()
-            early = " (stopped early)" if g.row.name in preset.stop_early else ""
+            early = " (stopped early)" if preset.stops_early(g.task, g.row.name) else ""
             lines.append(f"| {g.task} | {g.view.label} | {g.view.family} | {_seeds(g, preset)} | "
                          f"{fmt_interval(g.final(), 'success', '-')} | {_reached(g, g.steps_to(), 'steps')} | "
                          f"{fmt_hours(hours)}{early} |")
@@ -127,7 +128,7 @@ def answer(groups: list[Group], preset: Preset) -> list[str]:
     a sustained THRESHOLD), and which families those are."""
     steps, hours, winners = [], [], {}
     for task in preset.tasks:
-        full = [g for g in groups if g.task == task and g.done and g.row.name not in preset.stop_early]
+        full = [g for g in groups if g.task == task and g.done and not preset.stops_early(task, g.row.name)]
         if not full:
             continue
         top = max(g.final()["iqm"] or 0.0 for g in full)

@@ -148,13 +148,16 @@ def machine_label(config: dict[str, Any]) -> str:
 def load(preset: Preset, report_dir: Path) -> list[Group]:
     """Every (task, row view) of the grid with the seeds its folders hold, in the grid's order."""
     groups: dict[tuple[str, str], Group] = {}
+    configs = {(t, n, s): _config(cell_dir(report_dir, t, n, s)) for t, n, s in cells(preset)}
+    ran = {(t, n): c for (t, n, _), c in reversed(configs.items()) if c}  # a run seed's config: the row's views
     for task, name, seed in cells(preset):
         run_dir = cell_dir(report_dir, task, name, seed)
         rows = _metrics(run_dir)
-        config = _config(run_dir)
+        config = configs[task, name, seed]
         row, budget = parse_row(name), preset.row_steps(task, name)
-        for view in views(row, config):
-            group = groups.setdefault((task, view.label), Group(task, row, view, budget, config=config))
+        shown = config or ran.get((task, name), {})
+        for view in views(row, shown):
+            group = groups.setdefault((task, view.label), Group(task, row, view, budget, config=shown))
             curve = _curve(seed, rows, view.column, config, budget) if rows else None
             if curve is not None and row.pretrain is not None:
                 pre = pretrain_dir(report_dir, task, name, seed)

@@ -37,7 +37,7 @@ def test_no_preset_gives_two_rows_of_a_task_another_budget_evaluation_or_start(n
         for row in preset.agents:
             run = _resolve(preset, task, row, preset.seeds[0], Path("unused"), 2, every)
             steps = run.budget.env_steps
-            assert steps == preset.task_steps(task) or (row in preset.stop_early and steps < preset.task_steps(task))
+            assert steps == (preset.stops_early(task, row) or preset.task_steps(task))
             epoch = run.spec.epoch_steps(run.task, run.agent_cfg, run.train_cfg.n_envs)
             assert epoch == 0 or every % epoch == 0, (task, row, epoch, every)  # tests land on the same env steps
             named = {o.split("=", 1)[0] for o in parse_row(row).overrides}
@@ -72,7 +72,23 @@ def test_budgets_are_env_steps_whatever_the_epoch():
         check_cells(bad)
 
 
+def test_a_row_may_stop_early_on_some_tasks_only():
+    """stop_early per task: later patterns win, a task no pattern names (or a stop past the budget) trains
+    the whole budget, and the report's row is only marked where the row really stopped short."""
+    grid = make_grid("g", {"tasks": ["FetchPush", "FetchSlide", "HandManipulateBlockRotateZ"],
+                           "agents": ["mpc_ensemble", "ppo"], "steps": {"*": 300000, "Hand*": 400000},
+                           "stop_early": {"mpc_ensemble": {"*": 30000, "FetchPush": 50000, "Hand*": 500000}}})
+    assert [grid.row_steps(t, "mpc_ensemble") for t in grid.tasks] == [50000, 30000, 400000]
+    assert [grid.stops_early(t, "mpc_ensemble") for t in grid.tasks] == [50000, 30000, None]
+    assert {grid.row_steps(t, "ppo") for t in grid.tasks[:2]} == {300000}
+    assert grid.stops_early("FetchPush", "ppo") is None
+    plain = make_grid("g", {"tasks": ["FetchPush"], "agents": ["ppo"], "steps": 1000, "stop_early": {"ppo": 500}})
+    assert plain.row_steps("FetchPush", "ppo") == 500
+
+
 @pytest.mark.parametrize("data, message", [
+    ({"stop_early": {"ddpg_her": {"FetchPush": 0}}}, "stop_early.ddpg_her must be an integer >= 1"),
+    ({"stop_early": {"ddpg_her": "soon"}}, "stop_early.ddpg_her must be an integer >= 1"),
     ({"agents": ["ddpg_her", "ddpg_her"]}, "names ddpg_her twice"),
     ({"tasks": ["FetchPush", "FetchPush"]}, "names FetchPush twice"),
     ({"tasks": []}, "tasks is empty"),
@@ -162,3 +178,18 @@ def test_a_folder_of_dotfiles_alone_is_a_new_report(tmp_path):
     (other / "notes.txt").write_text("mine")
     with pytest.raises(UserError, match="is not a compare report"):
         prepare(PRESETS["smoke"], other)
+
+
+def test_a_report_folder_from_before_per_task_stops_reads_its_stops_on_every_task(tmp_path):
+    """A preset.json written when stop_early was row = env steps: the same stop on every task."""
+    import json
+    from dataclasses import asdict
+
+    from experiments import recorded_preset
+
+    grid = make_grid("g", {"tasks": ["FetchPush", "FetchSlide"], "agents": ["mpc_ensemble"], "steps": 300000,
+                           "stop_early": {"mpc_ensemble": 50000}})
+    old = {**asdict(grid), "stop_early": {"mpc_ensemble": 50000}}
+    (tmp_path / "preset.json").write_text(json.dumps(old))
+    held = recorded_preset(tmp_path)
+    assert [held.row_steps(t, "mpc_ensemble") for t in held.tasks] == [50000, 50000]

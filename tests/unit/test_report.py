@@ -128,6 +128,17 @@ def test_mpc_value_reports_its_plans_and_its_actor_as_two_rows(tmp_path):
         ("mpc_value@tuned [plans; reach-shaped plans]", "model-based", 0.5)]
 
 
+def test_a_row_with_two_views_and_seeds_not_run_yet_is_still_two_rows(tmp_path):
+    """Seeds 0 and 2 not run: their groups take the views of the seed that ran, not a third, plain row."""
+    grid = make_grid("t", {"tasks": ["FetchPush"], "agents": ["mpc_value@tuned"], "seeds": "0-2", "steps": 3000})
+    _fake_run(cell_dir(tmp_path, "FetchPush", "mpc_value@tuned", 1), [0.2, 0.9], agent="mpc_value",
+              finished=False, extra={"test_success_plan": 0.5},
+              agent_config={"test_policy": "actor", "side_test": 20, "shaping": "reach"})
+    groups = load(grid, tmp_path)
+    assert [(g.view.label, len(g.curves)) for g in groups] == [
+        ("mpc_value@tuned [actor; reach-shaped plans]", 1), ("mpc_value@tuned [plans; reach-shaped plans]", 1)]
+
+
 def test_every_row_against_a_named_one(tmp_path):
     grid = _grid(tmp_path, improvement=["*", "her_bc"])
     write_report(grid, tmp_path)
