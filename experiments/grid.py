@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import multiprocessing as mp
@@ -122,7 +123,10 @@ def _run_cell(task: str, name: str, seed: int, preset: Preset, run_dir: Path, jo
     if finished(run_dir, run.config()["budget"]):  # e.g. a committed cell on a fresh clone: no checkpoint needed
         return task, name, seed
     start_over_if_lost(run_dir, f"{task}/{name}/seed {seed}")
-    if parse_row(name).pretrain is not None:
+    row = parse_row(name)
+    needs = _takes_demos(row.agent) or (row.pretrain is not None and _takes_demos(row.pretrain.agent))
+    task_demos(preset, run_dir.parent.parent, task, wait=needs)  # the first cell of a task starts them
+    if row.pretrain is not None:
         source_dir = pretrain_dir(run_dir.parent.parent, task, name, seed)
         start_over_if_lost(source_dir, f"{task}/{name}/seed {seed}'s pretraining")
         source = _resolve(preset, task, name, seed, source_dir, jobs, every, pretrain=True)
@@ -224,17 +228,38 @@ def check_held(preset: Preset, task: str, name: str, seed: int, run_dir: Path, e
 
 
 def collect_demos(preset: Preset, report_dir: Path) -> None:
-    """Demos for every task of the preset, in the report's own Minari folder (kept for resumes): from the
-    scripted expert, or where a task has none from an mpc_oracle run made for it in report_dir/experts."""
+    """Demos for every task of the preset that its scripted expert demonstrates (seconds), in the report's own
+    Minari folder (kept for resumes). A task demonstrated by mpc_oracle (the Hand tasks: ~30 min of planning)
+    is left to its first cell that runs (task_demos), so a grid far from that task does not pay for it yet."""
     if not preset.demo_episodes:
         return
     os.environ["MINARI_DATASETS_PATH"] = str((report_dir / "minari").resolve())  # the runs' processes inherit it
+    for task in preset.tasks:
+        if demo_expert(task) == "scripted":
+            task_demos(preset, report_dir, task, wait=True)
+
+
+def task_demos(preset: Preset, report_dir: Path, task: str, wait: bool) -> None:
+    """The task's demos in the report's Minari folder, made once: from the scripted expert, or from an mpc_oracle
+    run made for the task in report_dir/experts. A cell that needs them (wait) waits while another process makes
+    them; one that does not (it only starts them early) goes on to train."""
+    if not preset.demo_episodes:
+        return
+    minari_dir = (report_dir / "minari").resolve()
+    os.environ["MINARI_DATASETS_PATH"] = str(minari_dir)
     from demos.cli import collect
     from demos.dataset import local_ids
 
-    for task in preset.tasks:
-        if demo_id(task) in local_ids():
-            continue
+    if demo_id(task) in local_ids():
+        return
+    minari_dir.mkdir(parents=True, exist_ok=True)
+    with open(minari_dir / f".{task}.lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:  # another cell is making them
+            return
+        if demo_id(task) in local_ids():  # made while this one waited
+            return
         expert = "scripted"
         if demo_expert(task) != "scripted":
             expert_dir = report_dir / "experts" / f"{task}__mpc_oracle"

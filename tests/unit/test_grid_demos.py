@@ -14,7 +14,9 @@ def test_a_task_without_a_scripted_expert_is_demonstrated_by_mpc_oracle(tmp_path
     monkeypatch.setattr(grid, "ORACLE_EXPERT", ("rollouts_per_epoch=1", "planner.population=8", "planner.horizon=3",
                                                 "planner.iterations=1", "n_test=2", "n_workers=0"))
     preset = make_grid("g", {"tasks": ["FetchReach"], "agents": ["bc"], "steps": 100, "demo_episodes": 4})
-    grid.collect_demos(preset, tmp_path)
+    grid.collect_demos(preset, tmp_path)  # the grid's start leaves the planned demos to the task's first cell
+    assert grid.demo_id("FetchReach") not in local_ids() and not (tmp_path / "experts").exists()
+    grid.task_demos(preset, tmp_path, "FetchReach", wait=False)
     assert (tmp_path / "experts" / "FetchReach__mpc_oracle" / "checkpoint.pt").exists()
     assert grid.demo_id("FetchReach") == "fetch-reach/mpc_oracle-v0" in local_ids()
     import minari
@@ -23,7 +25,25 @@ def test_a_task_without_a_scripted_expert_is_demonstrated_by_mpc_oracle(tmp_path
     assert data.total_episodes == 4
     successes = [bool(ep.infos["is_success"][-1]) for ep in data.iterate_episodes()]
     assert sum(successes) >= 3  # the simulator's own plans reach FetchReach's goals
-    grid.collect_demos(preset, tmp_path)  # a rerun keeps the dataset (resumes) rather than collecting again
+    grid.task_demos(preset, tmp_path, "FetchReach", wait=True)  # a rerun keeps the dataset, collects nothing
+
+
+def test_a_cell_that_needs_no_demos_does_not_wait_for_another_making_them(tmp_path, monkeypatch):
+    """While one process holds the task's lock (it is making the demos), a cell that only starts them early
+    returns at once and collects nothing; the lock's holder is the one that collects."""
+    import fcntl
+
+    from demos.dataset import local_ids
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "elsewhere"))
+    preset = make_grid("g", {"tasks": ["FetchReach"], "agents": ["bc"], "steps": 100, "demo_episodes": 2})
+    (tmp_path / "minari").mkdir()
+    with open(tmp_path / "minari" / ".FetchReach.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # flock locks are per open file: this one stands for another process
+        grid.task_demos(preset, tmp_path, "FetchReach", wait=False)
+        assert grid.demo_id("FetchReach") not in local_ids()
+    grid.task_demos(preset, tmp_path, "FetchReach", wait=False)  # the lock is free: it collects
+    assert grid.demo_id("FetchReach") in local_ids()
 
 
 @pytest.mark.parametrize("task, expert", [("FetchPush", "scripted"), ("HandManipulateBlockRotateZ", "mpc_oracle")])
