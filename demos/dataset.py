@@ -16,6 +16,7 @@ import hashlib
 import os
 import re
 import shutil
+import socket
 import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
@@ -161,7 +162,8 @@ def check_room(nbytes: int) -> None:
 
 STAGING = ".testbed-staging-"
 """Prefix of the hidden folders a dataset is written into before it is moved into the store (Minari
-lists no hidden folder, so a killed write's leftover is never shown as a dataset)."""
+lists no hidden folder, so a killed write's leftover is never shown as a dataset). The folder's name goes on
+with its writer's pid@host@: a store shared by several machines (a Ray grid) holds other hosts' writes."""
 
 
 @contextlib.contextmanager
@@ -171,7 +173,7 @@ def staging_store() -> Iterator[Path]:
     drop_leftovers()
     try:
         root.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f"{STAGING}{os.getpid()}-", dir=root))
+        staging = Path(tempfile.mkdtemp(prefix=f"{STAGING}{os.getpid()}@{socket.gethostname()}@", dir=root))
     except OSError as e:
         raise UserError(f"the dataset store {root} is not writable ({e.strerror}); set MINARI_DATASETS_PATH") from None
     old = os.environ.get("MINARI_DATASETS_PATH")
@@ -204,12 +206,14 @@ def publish(staging: Path, dataset_id: str) -> None:
 
 
 def leftovers() -> list[Path]:
-    """Staging folders of killed writes in the store (their pids are gone)."""
+    """Staging folders of killed writes in the store: this host's whose pids are gone (another host's pids
+    cannot be judged here, so its folders stay; a name without a host is of an older testbed, this host's)."""
     root = Path(datasets_path())
     out = []
     for p in root.glob(f"{STAGING}*") if root.is_dir() else []:
-        pid = p.name.removeprefix(STAGING).split("-", 1)[0]
-        if not (pid.isdigit() and pid_alive(int(pid))):
+        owner = p.name.removeprefix(STAGING)
+        pid, host = owner.split("@")[:2] if "@" in owner else (owner.split("-", 1)[0], socket.gethostname())
+        if host == socket.gethostname() and not (pid.isdigit() and pid_alive(int(pid))):
             out.append(p)
     return out
 

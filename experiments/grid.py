@@ -125,7 +125,13 @@ def _run_cell(task: str, name: str, seed: int, preset: Preset, run_dir: Path, jo
     start_over_if_lost(run_dir, f"{task}/{name}/seed {seed}")
     row = parse_row(name)
     needs = _takes_demos(row.agent) or (row.pretrain is not None and _takes_demos(row.pretrain.agent))
-    task_demos(preset, run_dir.parent.parent, task, wait=needs)  # the first cell of a task starts them
+    try:  # the first cell of a task makes them
+        task_demos(preset, run_dir.parent.parent, task, wait=needs)
+    except Exception as e:  # a cell that does not use them trains anyway
+        if needs:
+            raise
+        print(f"cell {task}/{name}/seed {seed}: could not make the task's demos ({one_line(e)}); it trains without "
+              "them, and the first cell that needs them tries again", flush=True)
     if row.pretrain is not None:
         source_dir = pretrain_dir(run_dir.parent.parent, task, name, seed)
         start_over_if_lost(source_dir, f"{task}/{name}/seed {seed}'s pretraining")

@@ -156,6 +156,16 @@ def _per_task(value: Any, key: str, name: str, tasks: tuple[str, ...]) -> dict[s
     return table
 
 
+def _stops(value: Any, row: str, name: str, tasks: tuple[str, ...]) -> dict[str, int]:
+    """A row's stop_early: env steps, or a table of task patterns -> env steps, each pattern naming a task."""
+    table = _per_task(value, f"stop_early.{row}", name, tasks)
+    idle = [p for p in table if not any(fnmatchcase(t, p) for t in tasks)]
+    if idle:
+        raise UserError(f"grid {name}: stop_early.{row} names {', '.join(repr(p) for p in idle)}, which matches "
+                        f"none of the grid's tasks ({', '.join(tasks)}); patterns are fnmatch, e.g. \"Hand*\"")
+    return table
+
+
 def make_grid(name: str, data: dict[str, Any]) -> Preset:
     """A Preset from the grid file's (or the command line's) fields; unknown or ill-typed fields: UserError."""
     known = {f.name for f in fields(Preset)} - {"name"}
@@ -217,7 +227,7 @@ def make_grid(name: str, data: dict[str, Any]) -> Preset:
                   n_test=ints["n_test"], demo_episodes=ints["demo_episodes"], overrides=overrides,
                   agent_overrides=agent_overrides, improvement=_pair(data.get("improvement", []), name),
                   until=None if until is None else float(until),
-                  stop_early={row: _per_task(v, f"stop_early.{row}", name, tasks) for row, v in stop.items()},
+                  stop_early={row: _stops(v, row, name, tasks) for row, v in stop.items()},
                   order=order)
 
 

@@ -5,6 +5,7 @@ CI runs it): 4.4 minutes on 2 cores beside a running benchmark grid, 2.8 CPU-min
 rerun starts a driver and its cells afresh, each importing torch)."""
 
 import os
+import socket
 from pathlib import Path
 
 import pytest
@@ -46,8 +47,10 @@ def test_the_next_writer_clears_what_a_killed_one_left(tmp_path, monkeypatch):
         assert not dead.exists() and live.exists()
     # a dataset store: a dead writer's staging folder goes before the next write; a live one's stays
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "store"))
-    gone, mine = tmp_path / "store" / f"{ds.STAGING}999999999-x", tmp_path / "store" / f"{ds.STAGING}{os.getpid()}-y"
-    (gone / "fetch-reach").mkdir(parents=True)
-    mine.mkdir()
-    ds.drop_leftovers()
-    assert not gone.exists() and mine.exists()
+    store, host = tmp_path / "store", socket.gethostname()
+    gone, mine = store / f"{ds.STAGING}999999999@{host}@x", store / f"{ds.STAGING}{os.getpid()}@{host}@y"
+    old, elsewhere = store / f"{ds.STAGING}999999998-z", store / f"{ds.STAGING}999999999@another-host@w"
+    for folder in (gone / "fetch-reach", mine, old, elsewhere):
+        folder.mkdir(parents=True)
+    ds.drop_leftovers()  # another host's write may be alive: its pid means nothing here
+    assert not gone.exists() and not old.exists() and mine.exists() and elsewhere.exists()

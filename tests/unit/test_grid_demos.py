@@ -49,3 +49,36 @@ def test_a_cell_that_needs_no_demos_does_not_wait_for_another_making_them(tmp_pa
 @pytest.mark.parametrize("task, expert", [("FetchPush", "scripted"), ("HandManipulateBlockRotateZ", "mpc_oracle")])
 def test_who_demonstrates_each_task(task, expert):
     assert grid.demo_expert(task) == expert
+
+
+def test_only_a_cell_that_takes_demos_waits_for_them_and_a_failure_stops_only_it(tmp_path, monkeypatch, capsys):
+    """_run_cell asks for the task's demos with wait=True for bc and a bc>... pipeline, wait=False for ppo;
+    a failure to make them fails the cell that needs them and lets the other train."""
+    asked, trained = [], []
+
+    def no_demos(preset, report_dir, task, wait):
+        asked.append(wait)
+        raise OSError("disk full")
+
+    monkeypatch.setattr(grid, "task_demos", no_demos)
+    monkeypatch.setattr(grid, "train", lambda run, resume=False: trained.append(run.spec.name))
+    preset = make_grid("g", {"tasks": ["FetchReach"], "agents": ["ppo", "bc", "bc>ddpg_her"], "steps": 1000,
+                             "demo_episodes": 2})
+    grid._run_cell("FetchReach", "ppo", 0, preset, grid.cell_dir(tmp_path, "FetchReach", "ppo", 0), 1)
+    assert asked == [False] and trained == ["ppo"] and "could not make the task's demos" in capsys.readouterr().out
+    for row in ("bc", "bc>ddpg_her"):
+        with pytest.raises(OSError, match="disk full"):
+            grid._run_cell("FetchReach", row, 0, preset, grid.cell_dir(tmp_path, "FetchReach", row, 0), 1)
+    assert asked == [False, True, True] and trained == ["ppo"]
+
+
+def test_a_cell_that_waited_for_the_lock_looks_again_before_collecting(tmp_path, monkeypatch):
+    """The demos made by the lock's last holder while this cell waited are not made a second time."""
+    import demos.cli
+    import demos.dataset
+
+    looks = iter([set(), {grid.demo_id("FetchReach")}])  # missing before the lock, there once it is held
+    monkeypatch.setattr(demos.dataset, "local_ids", lambda: next(looks))
+    monkeypatch.setattr(demos.cli, "collect", lambda **kw: pytest.fail("collected twice"))
+    preset = make_grid("g", {"tasks": ["FetchReach"], "agents": ["bc"], "steps": 100, "demo_episodes": 2})
+    grid.task_demos(preset, tmp_path, "FetchReach", wait=True)

@@ -37,7 +37,8 @@ def test_no_preset_gives_two_rows_of_a_task_another_budget_evaluation_or_start(n
         for row in preset.agents:
             run = _resolve(preset, task, row, preset.seeds[0], Path("unused"), 2, every)
             steps = run.budget.env_steps
-            assert steps == (preset.stops_early(task, row) or preset.task_steps(task))
+            stop = preset.stops_early(task, row)
+            assert steps == preset.task_steps(task) if stop is None else steps == stop < preset.task_steps(task)
             epoch = run.spec.epoch_steps(run.task, run.agent_cfg, run.train_cfg.n_envs)
             assert epoch == 0 or every % epoch == 0, (task, row, epoch, every)  # tests land on the same env steps
             named = {o.split("=", 1)[0] for o in parse_row(row).overrides}
@@ -89,6 +90,7 @@ def test_a_row_may_stop_early_on_some_tasks_only():
 @pytest.mark.parametrize("data, message", [
     ({"stop_early": {"ddpg_her": {"FetchPush": 0}}}, "stop_early.ddpg_her must be an integer >= 1"),
     ({"stop_early": {"ddpg_her": "soon"}}, "stop_early.ddpg_her must be an integer >= 1"),
+    ({"stop_early": {"ddpg_her": {"Fetchpush": 500}}}, "'Fetchpush', which matches none of the grid's tasks"),
     ({"agents": ["ddpg_her", "ddpg_her"]}, "names ddpg_her twice"),
     ({"tasks": ["FetchPush", "FetchPush"]}, "names FetchPush twice"),
     ({"tasks": []}, "tasks is empty"),
