@@ -166,6 +166,11 @@ lists no hidden folder, so a killed write's leftover is never shown as a dataset
 with its writer's pid@host@: a store shared by several machines (a Ray grid) holds other hosts' writes."""
 
 
+def staging_prefix(pid: int) -> str:
+    """The start of the staging folders' names of process `pid` on this host."""
+    return f"{STAGING}{pid}@{socket.gethostname()}@"
+
+
 @contextlib.contextmanager
 def staging_store() -> Iterator[Path]:
     """A private hidden store beside the real one; MINARI_DATASETS_PATH points there inside the block."""
@@ -173,7 +178,7 @@ def staging_store() -> Iterator[Path]:
     drop_leftovers()
     try:
         root.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f"{STAGING}{os.getpid()}@{socket.gethostname()}@", dir=root))
+        staging = Path(tempfile.mkdtemp(prefix=staging_prefix(os.getpid()), dir=root))
     except OSError as e:
         raise UserError(f"the dataset store {root} is not writable ({e.strerror}); set MINARI_DATASETS_PATH") from None
     old = os.environ.get("MINARI_DATASETS_PATH")

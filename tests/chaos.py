@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from demos import dataset as ds
-from demos.dataset import STAGING
+from demos.dataset import STAGING, staging_prefix
 from testbed.errors import UserError
 from testbed.tasks import get_task
 
@@ -340,7 +340,7 @@ def collect_drill(root: Path, kills: int = 6, seed: int = 0, episodes: int = 16)
         proc, started = collect(chaos), time.perf_counter()
         deadline = time.monotonic() + 300
         while in_write and proc.poll() is None and time.monotonic() < deadline and \
-                not list(chaos.glob(f"{STAGING}{proc.pid}-*")):
+                not list(chaos.glob(f"{staging_prefix(proc.pid)}*")):
             time.sleep(0.005)
         if ended(proc, at):
             state = dataset_state(chaos, digests, episodes)
@@ -351,7 +351,7 @@ def collect_drill(root: Path, kills: int = 6, seed: int = 0, episodes: int = 16)
             continue
         workers = children(proc.pid)
         victim = workers[0] if workers and pick < 0.5 else proc.pid
-        staged = list(chaos.glob(f"{STAGING}{proc.pid}-*"))
+        staged = list(chaos.glob(f"{staging_prefix(proc.pid)}*"))
         phase = ("after publish" if (chaos / DATASET).exists() else "write" if staged
                  else "collecting" if workers else "start-up")
         os.kill(victim, signal.SIGKILL)
