@@ -213,12 +213,12 @@ def publish(staging: Path, dataset_id: str) -> None:
 def leftovers() -> list[Path]:
     """Staging folders of killed writes in the store: this host's whose pids are gone (another host's pids
     cannot be judged here, so its folders stay; a name without a host is of an older testbed, this host's)."""
-    root = Path(datasets_path())
+    root, here = Path(datasets_path()), socket.gethostname()
     out = []
     for p in root.glob(f"{STAGING}*") if root.is_dir() else []:
         owner = p.name.removeprefix(STAGING)
-        pid, host = owner.split("@")[:2] if "@" in owner else (owner.split("-", 1)[0], socket.gethostname())
-        if host == socket.gethostname() and not (pid.isdigit() and pid_alive(int(pid))):
+        pid, host = owner.split("@")[:2] if "@" in owner else (owner.split("-", 1)[0], here)
+        if host == here and not (pid.isdigit() and pid_alive(int(pid))):
             out.append(p)
     return out
 

@@ -237,9 +237,6 @@ def collect_demos(preset: Preset, report_dir: Path) -> None:
     """Demos for every task of the preset that its scripted expert demonstrates (seconds), in the report's own
     Minari folder (kept for resumes). A task demonstrated by mpc_oracle (the Hand tasks: ~30 min of planning)
     is left to its first cell that runs (task_demos), so a grid far from that task does not pay for it yet."""
-    if not preset.demo_episodes:
-        return
-    os.environ["MINARI_DATASETS_PATH"] = str((report_dir / "minari").resolve())  # the runs' processes inherit it
     for task in preset.tasks:
         if demo_expert(task) == "scripted":
             task_demos(preset, report_dir, task, wait=True)
